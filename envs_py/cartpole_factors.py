@@ -1,0 +1,160 @@
+"""``cartpole_factors``: CartPole with one distractor per latent category (DESIGN 4.4).
+
+Discrete actions {0: push left, 1: push right}, the classic CartPole dynamics (Barto, Sutton
+and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own code: no GL.
+
+What the frame shows, one thing per latent block:
+
+- ``ar`` (controllable, reward-relevant): the main cartpole, in the upper part. The episode
+  terminates when its pole passes 12 degrees or the cart leaves [-2.4, 2.4], or is truncated
+  after 500 steps.
+- ``an`` (controllable, reward-irrelevant): a light in the top-right corner whose colour is
+  the last action (red for left, green for right).
+- ``nr`` (uncontrollable, reward-relevant): a gauge bar along the bottom, driven by a
+  clipped Gaussian random walk g in [0, 1].
+- ``nn`` (uncontrollable, reward-irrelevant): a second, smaller cartpole driven by random
+  actions (reset whenever it falls), optionally over a video background.
+
+Reward: ``1 + 0.5 * g`` on every step after which the main pole still stands, 0 on the step
+on which it falls. ``info["factors"]`` holds ``cartpole`` (x, x_dot, theta, theta_dot),
+``light`` (the last action), ``gauge`` (g), ``distractor`` (the second cartpole's four
+variables) and, with a video, ``background`` (playback position).
+"""
+
+from typing import Any, Dict, Optional
+
+import numpy as np
+from gymnasium import spaces
+
+from .options import Option, non_negative, positive_int, resolve
+from .videos import VideoPlayer, load_clips
+
+SIZE = 64
+GRAVITY, CART_MASS, POLE_MASS, HALF_LENGTH, FORCE, TAU = 9.8, 1.0, 0.1, 0.5, 10.0, 0.02
+THETA_LIMIT, X_LIMIT = 12 * 2 * np.pi / 360, 2.4
+
+OPTIONS = {
+    "background": Option("none", ("none", "video")),
+    "videos": Option("default"),
+    "video_split": Option("train", ("train", "eval", "all")),
+    "gauge_step": Option(0.05, check=non_negative()),
+    "max_steps": Option(500, check=positive_int()),
+    "seed": Option(None),
+}
+
+LIGHT_COLOURS = np.array([[230, 40, 40], [40, 230, 40]], dtype=np.uint8)
+
+
+class _Cartpole:
+    """The classic cart-pole: Euler integration of the equations of gymnasium's CartPole-v1."""
+
+    def __init__(self):
+        self.state = np.zeros(4)
+
+    def reset(self, rng: np.random.Generator) -> None:
+        self.state = rng.uniform(-0.05, 0.05, size=4)
+
+    def step(self, action: int) -> None:
+        x, x_dot, theta, theta_dot = self.state
+        force = FORCE if action == 1 else -FORCE
+        cos, sin = np.cos(theta), np.sin(theta)
+        total = CART_MASS + POLE_MASS
+        temp = (force + POLE_MASS * HALF_LENGTH * theta_dot**2 * sin) / total
+        theta_acc = (GRAVITY * sin - cos * temp) / (HALF_LENGTH * (4.0 / 3.0 - POLE_MASS * cos**2 / total))
+        x_acc = temp - POLE_MASS * HALF_LENGTH * theta_acc * cos / total
+        self.state = np.array([x + TAU * x_dot, x_dot + TAU * x_acc, theta + TAU * theta_dot, theta_dot + TAU * theta_acc])
+
+    def fallen(self) -> bool:
+        x, _, theta, _ = self.state
+        return bool(abs(x) > X_LIMIT or abs(theta) > THETA_LIMIT)
+
+
+def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, colour) -> None:
+    """Cart as a box on a rail, pole as a thick line, inside rows [top, top + height)."""
+    x, _, theta, _ = state
+    cx = int(round(SIZE / 2 + x * scale))
+    rail = top + height - 3
+    img[rail, :] = (110, 110, 110)
+    cart_w, cart_h = max(3, int(scale * 0.5)), max(2, int(scale * 0.3))
+    img[max(rail - cart_h, 0):rail, max(cx - cart_w // 2, 0):max(min(cx + cart_w // 2 + 1, SIZE), 0)] = colour
+    pole = 2 * HALF_LENGTH * scale * 1.6
+    for s in np.linspace(0.0, 1.0, 2 * int(pole) + 1):
+        px = int(round(cx + s * pole * np.sin(theta)))
+        py = int(round(rail - cart_h - s * pole * np.cos(theta)))
+        if 0 <= py < SIZE:
+            img[py, max(px - 1, 0):max(min(px + 1, SIZE), 0)] = (235, 200, 60)
+
+
+class CartpoleFactors:
+    """The environment; see the module docstring."""
+
+    def __init__(self, name: str = "cartpole_factors", **kwargs):
+        self.name = name
+        self.opts = resolve(name, OPTIONS, kwargs)
+        self.action_space = spaces.Discrete(2)
+        self.observation_space = spaces.Box(0, 255, (SIZE, SIZE, 3), dtype=np.uint8)
+        self.steps_per_episode = self.opts["max_steps"]
+        self.rng = np.random.default_rng(self.opts["seed"])
+        self.main, self.other = _Cartpole(), _Cartpole()
+        self.player = None
+        if self.opts["background"] == "video":
+            self.player = VideoPlayer(load_clips(self.opts["videos"], SIZE, False, self.opts["video_split"]))
+        self.gauge, self.light, self.t = 0.5, 0, 0
+        self.last_obs = None
+
+    def _draw(self) -> np.ndarray:
+        img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
+        if self.player is not None:
+            img[:] = self.player.current() // 2
+        _draw_cartpole(img, self.main.state, 10, 34, 12.0, (80, 140, 255))
+        _draw_cartpole(img, self.other.state, 44, 14, 5.0, (200, 90, 220))
+        img[1:7, SIZE - 7:SIZE - 1] = LIGHT_COLOURS[self.light]
+        img[SIZE - 4:SIZE - 1, 1:SIZE - 1] = (40, 40, 40)
+        img[SIZE - 4:SIZE - 1, 1:1 + int(round(self.gauge * (SIZE - 2)))] = (250, 250, 250)
+        return img
+
+    def _info(self) -> Dict[str, Any]:
+        factors = {
+            "cartpole": self.main.state.astype(np.float32),
+            "light": np.array([self.light], dtype=np.float32),
+            "gauge": np.array([self.gauge], dtype=np.float32),
+            "distractor": self.other.state.astype(np.float32),
+        }
+        if self.player is not None:
+            factors["background"] = np.array([self.player.position()], dtype=np.float32)
+        return {"factors": factors}
+
+    def reset(self, seed: Optional[int] = None):
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.main.reset(self.rng)
+        self.other.reset(self.rng)
+        self.gauge, self.light, self.t = float(self.rng.uniform(0.2, 0.8)), 0, 0
+        if self.player is not None:
+            self.player.reset(self.rng)
+        self.last_obs = self._draw()
+        return self.last_obs, self._info()
+
+    def step(self, action):
+        action = int(np.asarray(action).reshape(-1)[0])
+        if action not in (0, 1):
+            raise ValueError(f"{self.name}: action must be 0 or 1, got {action}")
+        self.main.step(action)
+        self.other.step(int(self.rng.integers(2)))
+        if self.other.fallen():
+            self.other.reset(self.rng)
+        self.gauge = float(np.clip(self.gauge + self.opts["gauge_step"] * self.rng.standard_normal(), 0.0, 1.0))
+        self.light, self.t = action, self.t + 1
+        if self.player is not None:
+            self.player.advance()
+        terminated = self.main.fallen()
+        truncated = not terminated and self.t >= self.opts["max_steps"]
+        reward = 0.0 if terminated else 1.0 + 0.5 * self.gauge
+        self.last_obs = self._draw()
+        return self.last_obs, reward, terminated, truncated, self._info()
+
+    def render(self):
+        return self.last_obs
+
+    def close(self):
+        pass

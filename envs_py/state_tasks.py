@@ -1,0 +1,80 @@
+"""State-vector tasks from gymnasium MuJoCo (``gym/<Id>``) and Meta-World v3
+(``metaworld/<task>``, ``metaworld_sparse/<task>``). DESIGN 4.5.
+
+Observations are float32 vectors. ``info["factors"]["agent"]`` is the simulator's qpos and
+qvel. Meta-World rewards are the dense shaped reward; the ``metaworld_sparse`` variant
+replaces it with the success indicator ``info["success"]`` (0 or 1). Meta-World episodes are
+truncated after 500 steps.
+"""
+
+from typing import Optional
+
+import numpy as np
+from gymnasium import spaces
+
+from . import gl
+from .options import Option, resolve
+
+GYM_OPTIONS = {"seed": Option(None)}
+METAWORLD_OPTIONS = {"seed": Option(None)}
+
+
+class _GymnasiumTask:
+    """A gymnasium environment with float32 observations and the physics as factors."""
+
+    def __init__(self, name: str, env, sparse: bool = False):
+        self.name, self.env, self.sparse = name, env, sparse
+        self.action_space = env.action_space
+        shape = env.observation_space.shape
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape, dtype=np.float32)
+        self.steps_per_episode = env.spec.max_episode_steps if env.spec else None
+        self.seed = None
+
+    def _info(self, info) -> dict:
+        data = self.env.unwrapped.data
+        out = {k: v for k, v in info.items() if np.isscalar(v)}
+        out["factors"] = {"agent": np.concatenate([data.qpos, data.qvel]).astype(np.float32)}
+        return out
+
+    def reset(self, seed: Optional[int] = None):
+        obs, info = self.env.reset(seed=seed)
+        return np.asarray(obs, dtype=np.float32), self._info(info)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(np.asarray(action, dtype=np.float32))
+        if self.sparse:
+            reward = float(info.get("success", 0.0))
+        return np.asarray(obs, dtype=np.float32), float(reward), bool(terminated), bool(truncated), self._info(info)
+
+    def render(self):
+        return None
+
+    def close(self):
+        self.env.close()
+
+
+def make_gym(name: str, env_id: str, **kwargs) -> _GymnasiumTask:
+    opts = resolve(name, GYM_OPTIONS, kwargs)
+    gl.select()
+    import gymnasium as gym
+
+    if env_id not in gym.registry:
+        raise ValueError(f"unknown gymnasium environment {env_id!r}")
+    env = gym.make(env_id, disable_env_checker=True)
+    task = _GymnasiumTask(name, env)
+    if opts["seed"] is not None:
+        env.reset(seed=opts["seed"])
+    return task
+
+
+def make_metaworld(name: str, task: str, sparse: bool, **kwargs) -> _GymnasiumTask:
+    opts = resolve(name, METAWORLD_OPTIONS, kwargs)
+    gl.select()
+    import gymnasium as gym
+    import metaworld
+
+    env_name = task if task.endswith("-v3") else f"{task}-v3"
+    if env_name not in metaworld.ALL_V3_ENVIRONMENTS:
+        raise ValueError(f"unknown Meta-World task {task!r}")
+    env = gym.make("Meta-World/MT1", env_name=env_name, seed=opts["seed"], disable_env_checker=True)
+    return _GymnasiumTask(name, env, sparse=sparse)

@@ -1,0 +1,197 @@
+"""Behaviour of the envs_py tasks: spaces, seeding, distractors, cartpole_factors, vectors."""
+
+import numpy as np
+import pytest
+
+import envs_py
+from envs_py.cartpole_factors import LIGHT_COLOURS
+from envs_py.videos import VideoError
+
+STATE_TASKS = ["dmc_state/cartpole_swingup", "gym/Hopper-v5", "metaworld/reach", "metaworld_sparse/reach"]
+
+
+def rollout(env, seed, steps, actions=None):
+    obs, info = env.reset(seed=seed)
+    out = [(obs.copy(), 0.0, info)]
+    rng = np.random.default_rng(seed)
+    for t in range(steps):
+        if actions is not None:
+            a = actions[t]
+        elif hasattr(env.action_space, "n"):
+            a = int(rng.integers(env.action_space.n))
+        else:
+            a = rng.uniform(-1, 1, env.action_space.shape)
+        obs, r, term, trunc, info = env.step(a)
+        out.append((obs.copy(), r, info))
+    return out
+
+
+@pytest.mark.parametrize("name", ["dmc/cheetah_run", "cartpole_factors"])
+def test_pixel_tasks_reset_and_step(name):
+    env = envs_py.make(name, seed=0)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    assert env.observation_space.shape == (64, 64, 3)
+    action = 1 if hasattr(env.action_space, "n") else np.zeros(env.action_space.shape)
+    obs, r, term, trunc, info = env.step(action)
+    assert obs.shape == (64, 64, 3) and obs.dtype == np.uint8
+    assert isinstance(r, float) and isinstance(term, bool) and isinstance(trunc, bool)
+    assert all(v.dtype == np.float32 and v.ndim == 1 for v in info["factors"].values())
+
+
+@pytest.mark.parametrize("name", STATE_TASKS)
+def test_state_tasks_reset_and_step(name):
+    env = envs_py.make(name, seed=0)
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32 and obs.shape == env.observation_space.shape and obs.ndim == 1
+    obs2, r, term, trunc, info = env.step(np.zeros(env.action_space.shape, np.float32))
+    assert obs2.dtype == np.float32 and obs2.shape == obs.shape
+    assert np.isfinite(r) and info["factors"]["agent"].dtype == np.float32
+    if name.startswith("metaworld_sparse"):
+        assert r in (0.0, 1.0)
+
+
+@pytest.mark.parametrize("name,kwargs", [("dmc/walker_walk", {"distractor": "video"}), ("cartpole_factors", {"background": "video"})])
+def test_same_seed_same_frames(name, kwargs):
+    a = rollout(envs_py.make(name, **kwargs), seed=7, steps=4)
+    b = rollout(envs_py.make(name, **kwargs), seed=7, steps=4)
+    c = rollout(envs_py.make(name, **kwargs), seed=8, steps=4)
+    assert all(np.array_equal(x[0], y[0]) and x[1] == y[1] for x, y in zip(a, b))
+    assert not all(np.array_equal(x[0], y[0]) for x, y in zip(a, c))
+
+
+def test_video_segmentation_keeps_agent_pixels_and_moves_background():
+    kw = dict(seed=3, render_quality="fast")
+    video = envs_py.make("dmc/cheetah_run", distractor="video", return_mask=True, videos="test", **kw)
+    plain = envs_py.make("dmc/cheetah_run", distractor="none", **kw)
+    acts = np.random.default_rng(0).uniform(-1, 1, (6, 6))
+    rv, rp = rollout(video, 3, 6, acts), rollout(plain, 3, 6, acts)
+    for (ov, _, iv), (op, _, _) in zip(rv, rp):
+        agent = ~iv["mask"]
+        assert 0 < agent.sum() < agent.size
+        assert np.array_equal(ov[agent], op[agent])
+        assert not np.array_equal(ov[~agent], op[~agent])
+    first, last = rv[0], rv[-1]
+    both = first[2]["mask"] & last[2]["mask"]
+    assert np.abs(first[0][both].astype(int) - last[0][both].astype(int)).mean() > 1.0
+
+
+def test_color_mask_replaces_blue_background():
+    env = envs_py.make("dmc/cheetah_run", distractor="video", mask="color", return_mask=True, videos="test", seed=0)
+    obs, info = env.reset(seed=0)
+    assert 0.2 < info["mask"].mean() < 1.0
+
+
+def test_noisy_sensor_reward_follows_background_brightness():
+    kw = dict(seed=5, videos="test", action_repeat=1, render_quality="fast", sensor_noise=0.5)
+    clean = envs_py.make("dmc/cheetah_run", distractor="video", **kw)
+    noisy = envs_py.make("dmc/cheetah_run", distractor="video_noisy_sensor", **kw)
+    acts = np.random.default_rng(1).uniform(-1, 1, (5, 6))
+    for (_, rc, _), (_, rn, info) in list(zip(rollout(clean, 5, 5, acts), rollout(noisy, 5, 5, acts)))[1:]:
+        brightness = info["factors"]["background"][1]
+        assert rn - rc == pytest.approx(0.5 * (2 * brightness - 1), abs=1e-5)
+        assert rn != rc
+
+
+def test_camera_jitter_moves_the_frame():
+    kw = dict(seed=2, videos="test", return_mask=True, render_quality="fast")
+    still = envs_py.make("dmc/cheetah_run", distractor="video", **kw)
+    shaky = envs_py.make("dmc/cheetah_run", distractor="video_camera_jitter", **kw)
+    acts = np.zeros((8, 6))
+    rs, rj = rollout(still, 2, 8, acts), rollout(shaky, 2, 8, acts)
+    assert np.array_equal(rs[0][2]["mask"], rj[0][2]["mask"])  # no offset at reset
+    assert not np.array_equal(rs[-1][2]["mask"], rj[-1][2]["mask"])
+    assert np.linalg.norm(rj[-1][2]["factors"]["camera"]) > 0
+
+
+def test_cartpole_light_follows_action():
+    env = envs_py.make("cartpole_factors", seed=0)
+    env.reset(seed=0)
+    for a in [1, 0, 0, 1]:
+        obs, _, _, _, info = env.step(a)
+        assert np.array_equal(obs[3, 60], LIGHT_COLOURS[a])
+        assert info["factors"]["light"][0] == a
+
+
+def test_cartpole_reward_and_termination():
+    env = envs_py.make("cartpole_factors", seed=1)
+    env.reset(seed=1)
+    for t in range(200):
+        _, r, term, trunc, info = env.step(1)  # always push right: the pole falls
+        if term:
+            assert r == 0.0
+            break
+        assert r == pytest.approx(1.0 + 0.5 * info["factors"]["gauge"][0])
+    else:
+        pytest.fail("the pole never fell")
+    assert t < 100
+
+
+def test_vector_env_equals_single_envs():
+    n, steps = 2, 30
+    acts = np.random.default_rng(0).integers(0, 2, (steps, n))
+    vec = envs_py.make_vector("cartpole_factors", n)
+    obs, _ = vec.reset(seed=10)
+    frames = [obs.copy()]
+    rewards = []
+    for t in range(steps):
+        obs, r, term, trunc, infos = vec.step(acts[t])
+        frames.append(np.stack([inf["final_obs"] if (term[i] or trunc[i]) else obs[i] for i, inf in enumerate(infos)]))
+        rewards.append(r)
+        if term.any() or trunc.any():
+            break
+    vec.close()
+    for i in range(n):
+        single = rollout(envs_py.make("cartpole_factors"), 10 + i, len(frames) - 1, acts[:, i])
+        assert all(np.array_equal(f[i], s[0]) for f, s in zip(frames, single))
+        assert all(np.float32(r[i]) == np.float32(s[1]) for r, s in zip(rewards, single[1:]))
+
+
+def test_vector_env_dmc_equals_single_env():
+    acts = np.random.default_rng(0).uniform(-1, 1, (3, 1, 6))
+    vec = envs_py.make_vector("dmc/cheetah_run", 1, distractor="video", videos="test", render_quality="fast")
+    obs, _ = vec.reset(seed=4)
+    got = [obs[0].copy()] + [vec.step(a)[0][0].copy() for a in acts]
+    vec.close()
+    want = rollout(envs_py.make("dmc/cheetah_run", distractor="video", videos="test", render_quality="fast"), 4, 3, acts[:, 0])
+    assert all(np.array_equal(g, w[0]) for g, w in zip(got, want))
+
+
+def test_vector_worker_error_carries_the_message():
+    vec = envs_py.make_vector("cartpole_factors", 1)
+    vec.reset(seed=0)
+    with pytest.raises(envs_py.vector.EnvError, match="action must be 0 or 1"):
+        vec.step([5])
+    vec.close()
+
+
+def test_dead_worker_is_reported():
+    vec = envs_py.make_vector("cartpole_factors", 2, timeout=30)
+    vec.reset(seed=0)
+    vec.procs[1].kill()
+    vec.procs[1].join()
+    with pytest.raises(envs_py.vector.WorkerDied, match="worker 1"):
+        vec.step([0, 1])
+    vec.close()
+
+
+def test_missing_video_directory_is_named(tmp_path):
+    missing = tmp_path / "nowhere"
+    with pytest.raises(VideoError, match=str(missing)):
+        envs_py.make("dmc/cheetah_run", distractor="video", videos=str(missing))
+
+
+def test_corrupt_video_is_named(tmp_path):
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"this is not a video" * 100)
+    with pytest.raises(VideoError, match="broken.mp4"):
+        envs_py.make("cartpole_factors", background="video", videos=str(tmp_path))
+
+
+def test_unknown_option_and_task_are_named():
+    with pytest.raises(ValueError, match="distracter.*did you mean 'distractor'"):
+        envs_py.make("dmc/cheetah_run", distracter="video")
+    with pytest.raises(ValueError, match="'video_blurry' is not one of"):
+        envs_py.make("dmc/cheetah_run", distractor="video_blurry")
+    with pytest.raises(ValueError, match="unknown task 'dmc_pixels/cheetah'"):
+        envs_py.make("dmc_pixels/cheetah")

@@ -1,0 +1,213 @@
+"""``make_vector``: n copies of a task in worker processes, observations in shared memory.
+
+Each worker builds its own environment and writes its observation into one slot of a
+memory-mapped file under /dev/shm, which the parent unlinks as soon as every worker has
+mapped it, so nothing is left behind if the process dies. Only the small things (rewards,
+flags, factors) travel through the pipes.
+
+Episodes reset automatically: when copy i ends, the observation returned for it is the first
+of its next episode, and ``infos[i]`` carries ``final_obs`` and ``final_factors`` of the
+episode that ended, plus ``reset_factors`` of the new one.
+
+Seeding: ``reset(seed=s)`` seeds copy i with ``s + i``, so n workers give the trajectories of
+n single environments seeded s, s+1, ... A worker that dies is reported with its exit code
+(``WorkerDied``), and never waited on forever.
+"""
+
+import multiprocessing as mp
+import os
+import tempfile
+import traceback
+import uuid
+from multiprocessing.connection import wait
+from typing import Any, List, Optional, Sequence
+
+import numpy as np
+
+from .gl import python_executable
+
+
+class EnvError(RuntimeError):
+    """An exception inside a worker's environment, with the worker's traceback."""
+
+
+class WorkerDied(RuntimeError):
+    """A worker process exited while the parent was waiting for it."""
+
+
+def _space_spec(space) -> dict:
+    if hasattr(space, "n"):
+        return {"kind": "discrete", "n": int(space.n)}
+    return {"kind": "box", "shape": tuple(space.shape), "low": np.asarray(space.low).tolist(),
+            "high": np.asarray(space.high).tolist()}
+
+
+def _worker(index: int, name: str, kwargs: dict, conn) -> None:
+    from . import make
+
+    try:
+        env = make(name, **kwargs)
+        space = env.observation_space
+        conn.send(("ready", {"obs_shape": tuple(space.shape), "obs_dtype": np.dtype(space.dtype).str,
+                             "action": _space_spec(env.action_space),
+                             "steps_per_episode": getattr(env, "steps_per_episode", None)}))
+        _, path, shape, dtype = conn.recv()
+        slots = np.memmap(path, dtype=np.dtype(dtype), mode="r+", shape=tuple(shape))
+        conn.send(("ok", None))
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+        return
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except (EOFError, KeyboardInterrupt):
+            return
+        try:
+            if cmd == "reset":
+                obs, info = env.reset(seed=arg)
+                slots[index] = obs
+                conn.send(("ok", info))
+            elif cmd == "step":
+                obs, reward, terminated, truncated, info = env.step(arg)
+                if terminated or truncated:
+                    info = dict(info, final_obs=np.asarray(obs).copy(), final_factors=info.get("factors"))
+                    obs, reset_info = env.reset()
+                    info["reset_factors"] = reset_info.get("factors")
+                    info["factors"] = reset_info.get("factors")
+                slots[index] = obs
+                conn.send(("ok", (reward, terminated, truncated, info)))
+            elif cmd == "close":
+                env.close()
+                conn.send(("ok", None))
+                return
+            else:
+                raise ValueError(f"unknown command {cmd!r}")
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
+
+
+class VectorEnv:
+    """n copies of one task in worker processes. See the module docstring."""
+
+    def __init__(self, name: str, n: int, timeout: float = 300.0, copy: bool = True, **kwargs):
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"make_vector: n must be a positive integer, got {n!r}")
+        if name != "cartpole_factors":
+            from . import gl
+
+            gl.select()  # probe once here; the workers inherit MUJOCO_GL
+        self.name, self.n, self.timeout, self.copy = name, n, timeout, copy
+        ctx = mp.get_context("spawn")
+        ctx.set_executable(python_executable())
+        self.conns, self.procs = [], []
+        self._closed = False
+        for i in range(n):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(i, name, kwargs, child), daemon=True, name=f"envs_py-{name}-{i}")
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        specs = self._gather()
+        spec = specs[0]
+        self.single_observation_shape = spec["obs_shape"]
+        self.obs_dtype = np.dtype(spec["obs_dtype"])
+        self.action = spec["action"]
+        self.steps_per_episode = spec["steps_per_episode"]
+        shape = (n,) + tuple(spec["obs_shape"])
+        path = os.path.join("/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir(), f"envs_py-{uuid.uuid4().hex}")
+        self.slots = np.memmap(path, dtype=self.obs_dtype, mode="w+", shape=shape)
+        try:
+            for i in range(n):
+                self._send(i, ("attach", path, shape, self.obs_dtype.str))
+            self._gather()
+        finally:
+            os.unlink(path)
+
+    # -- plumbing ----------------------------------------------------------------------
+
+    def _recv(self, i: int) -> Any:
+        conn, proc = self.conns[i], self.procs[i]
+        ready = wait([conn, proc.sentinel], timeout=self.timeout)
+        if conn in ready:
+            try:
+                status, payload = conn.recv()
+            except EOFError:
+                status, payload = None, None
+            if status == "error":
+                raise EnvError(f"{self.name} (worker {i}): {payload.strip()}")
+            if status is not None:
+                return payload
+        if not ready:
+            raise WorkerDied(f"{self.name}: worker {i} (pid {proc.pid}) gave no answer in {self.timeout:.0f} s")
+        proc.join(timeout=5)
+        raise WorkerDied(f"{self.name}: worker {i} (pid {proc.pid}) died with exit code {proc.exitcode}")
+
+    def _send(self, i: int, message) -> None:
+        try:
+            self.conns[i].send(message)
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            proc = self.procs[i]
+            proc.join(timeout=5)
+            raise WorkerDied(f"{self.name}: worker {i} (pid {proc.pid}) died with exit code {proc.exitcode}") from None
+
+    def _gather(self) -> List[Any]:
+        return [self._recv(i) for i in range(self.n)]
+
+    def _obs(self) -> np.ndarray:
+        return np.array(self.slots) if self.copy else self.slots
+
+    # -- API ---------------------------------------------------------------------------
+
+    def reset(self, seed: Optional[Any] = None):
+        """Reset every copy; ``seed`` is an int (copy i gets seed + i), a list, or None."""
+        seeds: Sequence[Optional[int]]
+        if seed is None:
+            seeds = [None] * self.n
+        elif isinstance(seed, (list, tuple)):
+            seeds = list(seed)
+        else:
+            seeds = [int(seed) + i for i in range(self.n)]
+        for i, s in enumerate(seeds):
+            self._send(i, ("reset", s))
+        infos = self._gather()
+        return self._obs(), infos
+
+    def step_async(self, actions) -> None:
+        actions = np.asarray(actions)
+        for i, a in enumerate(actions):
+            self._send(i, ("step", a))
+
+    def step_wait(self):
+        results = self._gather()
+        rewards = np.array([r[0] for r in results], dtype=np.float32)
+        terminated = np.array([r[1] for r in results], dtype=bool)
+        truncated = np.array([r[2] for r in results], dtype=bool)
+        return self._obs(), rewards, terminated, truncated, [r[3] for r in results]
+
+    def step(self, actions):
+        self.step_async(actions)
+        return self.step_wait()
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for conn, proc in zip(self.conns, self.procs):
+            try:
+                if proc.is_alive():
+                    conn.send(("close", None))
+                    if conn.poll(10):
+                        conn.recv()
+            except (OSError, EOFError, BrokenPipeError):
+                pass
+            proc.join(timeout=5)
+            if proc.is_alive():
+                proc.kill()
+            conn.close()
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
