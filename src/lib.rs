@@ -1,1 +1,8 @@
+//! ifactor-cip: an IFactor-style four-block world model with Causal Information
+//! Prioritization, on candle. See `DESIGN.md` in the docs for the map of the crate.
 
+pub mod bench;
+pub mod env;
+pub mod error;
+
+pub use error::{Error, Result};

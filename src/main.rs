@@ -1,1 +1,106 @@
-fn main() {}
+//! `cip`: the command line of ifactor-cip (DESIGN 2).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use ifactor_cip::bench::env::EnvBench;
+use ifactor_cip::env::{preview, EnvOptions, OptionValue};
+use ifactor_cip::{Error, Result};
+
+#[derive(Parser)]
+#[command(name = "cip", version, about = "IFactor world models with Causal Information Prioritization")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the tasks, or preview one as a strip of frames.
+    Envs {
+        /// Write a PNG strip of this task's frames (and, for dmc tasks, its background mask).
+        #[arg(long, value_name = "TASK")]
+        preview: Option<String>,
+        /// Where to write the preview.
+        #[arg(long, value_name = "FILE.png", default_value = "preview.png")]
+        out: PathBuf,
+        /// Frames in the strip.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        /// Random-action steps between two frames of the strip.
+        #[arg(long, default_value_t = 10)]
+        every: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Task options, e.g. --set distractor=video (an `env.` prefix is accepted).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+    },
+    /// Benchmarks, measured side by side against a peer in the same run.
+    Bench {
+        #[command(subcommand)]
+        what: BenchCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Frames per second through the bridge (1 and 2 workers) against raw dm_control.
+    Env {
+        #[arg(long, default_value = "cheetah_run")]
+        task: String,
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+        #[arg(long, default_value_t = 2)]
+        action_repeat: usize,
+    },
+}
+
+fn env_options(sets: &[String]) -> Result<EnvOptions> {
+    sets.iter()
+        .map(|s| {
+            let (key, value) = s.split_once('=').ok_or_else(|| Error::config(s.as_str(), "expected --set KEY=VALUE"))?;
+            let key = key.trim().strip_prefix("env.").unwrap_or(key.trim());
+            Ok((key.to_string(), OptionValue::parse(value)))
+        })
+        .collect()
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Envs { preview: Some(task), out, frames, every, seed, set } => {
+            if frames == 0 {
+                return Err(Error::config("--frames", "must be at least 1"));
+            }
+            preview::write_strip(&task, &env_options(&set)?, frames, every, seed, &out)?;
+            println!("wrote {}", out.display());
+        }
+        Command::Envs { preview: None, .. } => {
+            for (name, about) in ifactor_cip::env::python::list_tasks()? {
+                println!("{name:<32} {about}");
+            }
+        }
+        Command::Bench { what: BenchCommand::Env { task, steps, rounds, action_repeat } } => {
+            let (domain, task) = task
+                .split_once('_')
+                .ok_or_else(|| Error::config("--task", format!("{task:?} is not <domain>_<task>, e.g. cheetah_run")))?;
+            let bench = EnvBench { domain: domain.into(), task: task.into(), steps, rounds, action_repeat };
+            println!("{}", bench.run()?);
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
