@@ -2,7 +2,9 @@
 //! Prioritization, on candle. See `DESIGN.md` in the docs for the map of the crate.
 
 pub mod bench;
+pub mod encoder;
 pub mod env;
 pub mod error;
+pub mod train;
 
 pub use error::{Error, Result};

@@ -1,0 +1,4 @@
+//! Training utilities shared by the world model, the actor-critic and SAC.
+
+pub mod optim;
+pub mod params;

@@ -1,0 +1,215 @@
+//! Adam / AdamW whose state can be saved and restored exactly, and gradient clipping.
+//!
+//! candle-nn's AdamW keeps its moments private, so a resumed run could not continue the
+//! same trajectory. [`Adam`] stores the first and second moments and the step count, and
+//! writes them to safetensors under readable names (`m.<param>`, `v.<param>`, `step`).
+//!
+//! Update (Kingma & Ba 2015, with decoupled weight decay from Loshchilov & Hutter 2019):
+//! m <- b1 m + (1 - b1) g, v <- b2 v + (1 - b2) g^2,
+//! theta <- theta (1 - lr wd) - lr (m / (1 - b1^t)) / (sqrt(v / (1 - b2^t)) + eps).
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Device, Tensor, Var};
+
+use crate::error::{Error, Result};
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AdamConfig {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+}
+
+impl Default for AdamConfig {
+    fn default() -> Self {
+        AdamConfig { lr: 1e-3, beta1: 0.9, beta2: 0.999, eps: 1e-8, weight_decay: 0.0 }
+    }
+}
+
+pub struct Adam {
+    pub config: AdamConfig,
+    vars: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+    step: u64,
+}
+
+impl Adam {
+    /// An optimiser over named variables (names become the keys of the saved state).
+    pub fn new(vars: Vec<(String, Var)>, config: AdamConfig) -> Result<Self> {
+        let zeros = |v: &Var| v.zeros_like();
+        let m = vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<Vec<_>>>()?;
+        let v = vars.iter().map(|(_, v)| zeros(v)).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Adam { config, vars, m, v, step: 0 })
+    }
+
+    pub fn step_count(&self) -> u64 {
+        self.step
+    }
+
+    pub fn vars(&self) -> impl Iterator<Item = &Var> {
+        self.vars.iter().map(|(_, v)| v)
+    }
+
+    /// One update from the gradients; variables without a gradient are left as they are.
+    pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step += 1;
+        let c = self.config;
+        let t = self.step as i32;
+        let (bias1, bias2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var) else { continue };
+            let m = ((&self.m[i] * c.beta1)? + (g * (1.0 - c.beta1))?)?;
+            let v = ((&self.v[i] * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            let update = ((&m * (c.lr / bias1))? / ((&v * (1.0 / bias2))?.sqrt()? + c.eps)?)?;
+            let decayed = if c.weight_decay > 0.0 { (var.as_tensor() * (1.0 - c.lr * c.weight_decay))? } else { var.as_tensor().clone() };
+            var.set(&(decayed - update)?)?;
+            self.m[i] = m;
+            self.v[i] = v;
+        }
+        Ok(())
+    }
+
+    /// The moments and step count, as named tensors.
+    pub fn state(&self) -> Result<HashMap<String, Tensor>> {
+        let mut out = HashMap::new();
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            out.insert(format!("m.{name}"), self.m[i].clone());
+            out.insert(format!("v.{name}"), self.v[i].clone());
+        }
+        out.insert("step".into(), Tensor::new(&[self.step as i64], &Device::Cpu)?);
+        Ok(out)
+    }
+
+    /// Restore the state written by [`Adam::state`]. Every moment must be there with the
+    /// shape of its variable; nothing is changed unless all of them are.
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |key: &str, like: &Var| -> Result<Tensor> {
+            let t = state.get(key).ok_or_else(|| Error::Msg(format!("optimizer state has no {key}")))?;
+            if t.shape() != like.shape() {
+                return Err(Error::Msg(format!("optimizer state {key} has shape {:?}, the parameter {:?}", t.dims(), like.dims())));
+            }
+            Ok(t.to_device(like.device())?.to_dtype(like.dtype())?)
+        };
+        let mut m = Vec::with_capacity(self.vars.len());
+        let mut v = Vec::with_capacity(self.vars.len());
+        for (name, var) in &self.vars {
+            m.push(get(&format!("m.{name}"), var)?);
+            v.push(get(&format!("v.{name}"), var)?);
+        }
+        let step = state.get("step").ok_or_else(|| Error::Msg("optimizer state has no step".into()))?;
+        self.step = step.to_dtype(DType::I64)?.flatten_all()?.to_vec1::<i64>()?[0] as u64;
+        self.m = m;
+        self.v = v;
+        Ok(())
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        candle_core::safetensors::save(&self.state()?, path).map_err(Error::from)
+    }
+
+    pub fn load(&mut self, path: &Path) -> Result<()> {
+        let state = candle_core::safetensors::load(path, &Device::Cpu)?;
+        self.load_state(&state)
+    }
+}
+
+/// Scale the gradients of `vars` so that their global L2 norm is at most `max_norm`.
+/// Returns the norm before clipping.
+pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var>, max_norm: f64) -> Result<f64> {
+    let vars: Vec<&Var> = vars.into_iter().collect();
+    let mut total = 0f64;
+    for var in &vars {
+        if let Some(g) = grads.get(var) {
+            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        }
+    }
+    let norm = total.sqrt();
+    if norm > max_norm {
+        let scale = max_norm / (norm + 1e-6);
+        for var in vars {
+            if let Some(g) = grads.remove(var) {
+                grads.insert(var, (g * scale)?);
+            }
+        }
+    }
+    Ok(norm)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::params::Params;
+
+    fn quadratic_grads(w: &Var) -> GradStore {
+        let target = Tensor::new(&[1f32, -2.0, 3.0], &Device::Cpu).unwrap();
+        (w.as_tensor() - target).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap()
+    }
+
+    fn setup() -> (Var, Adam) {
+        let p = Params::new(0);
+        p.builder(&Device::Cpu).get_with_hints(3, "w", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 }).unwrap();
+        let vars = p.vars();
+        let w = vars[0].1.clone();
+        (w, Adam::new(vars, AdamConfig { lr: 0.1, weight_decay: 0.01, ..Default::default() }).unwrap())
+    }
+
+    #[test]
+    fn adam_minimises_a_quadratic() {
+        let (w, mut opt) = setup();
+        for _ in 0..300 {
+            let g = quadratic_grads(&w);
+            opt.step(&g).unwrap();
+        }
+        let got = w.as_tensor().to_vec1::<f32>().unwrap();
+        for (a, b) in got.iter().zip([1.0, -2.0, 3.0]) {
+            assert!((a - b).abs() < 0.1, "{got:?}");
+        }
+    }
+
+    #[test]
+    fn saved_state_reloads_to_a_bit_identical_next_step() {
+        let dir = std::env::temp_dir().join(format!("cip-adam-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (w, mut opt) = setup();
+        for _ in 0..5 {
+            opt.step(&quadratic_grads(&w)).unwrap();
+        }
+        opt.save(&dir.join("adam.safetensors")).unwrap();
+        let before = w.as_tensor().copy().unwrap();
+        opt.step(&quadratic_grads(&w)).unwrap();
+        let expected = w.as_tensor().to_vec1::<f32>().unwrap();
+
+        let (w2, mut fresh) = setup();
+        w2.set(&before).unwrap();
+        fresh.load(&dir.join("adam.safetensors")).unwrap();
+        assert_eq!(fresh.step_count(), 5);
+        fresh.step(&quadratic_grads(&w2)).unwrap();
+        let got = w2.as_tensor().to_vec1::<f32>().unwrap();
+        assert_eq!(got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(), expected.iter().map(|v| v.to_bits()).collect::<Vec<_>>());
+        std::fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn clipping_scales_gradients_to_the_norm() {
+        let a = Var::new(&[3f32, 0.0], &Device::Cpu).unwrap();
+        let b = Var::new(&[0f32, 4.0], &Device::Cpu).unwrap();
+        let loss = ((a.as_tensor().sqr().unwrap().sum_all().unwrap() + b.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap() * 0.5).unwrap();
+        let mut grads = loss.backward().unwrap();
+        let norm = clip_grad_norm(&mut grads, [&a, &b], 1.0).unwrap();
+        assert!((norm - 5.0).abs() < 1e-6);
+        let ga = grads.get(&a).unwrap().to_vec1::<f32>().unwrap();
+        let gb = grads.get(&b).unwrap().to_vec1::<f32>().unwrap();
+        let after = (ga.iter().chain(&gb).map(|v| v * v).sum::<f32>()).sqrt();
+        assert!((after - 1.0).abs() < 1e-5, "{after}");
+        assert!((ga[0] / gb[1] - 0.75).abs() < 1e-6, "direction is kept");
+        // Below the threshold nothing changes.
+        let norm = clip_grad_norm(&mut grads, [&a, &b], 10.0).unwrap();
+        assert!((norm - 1.0).abs() < 1e-5);
+    }
+}

@@ -1,0 +1,118 @@
+//! Parameters with seeded initialisation.
+//!
+//! candle's CPU RNG cannot be seeded, so `VarMap`'s random inits differ from run to run.
+//! [`Params`] is a `VarBuilder` backend that draws every initial value from a seeded ChaCha
+//! RNG instead, in the order the model asks for them. The usual candle idioms (`vb.pp(..)`,
+//! `candle_nn::linear(.., vb)`) work unchanged.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{DType, Device, Result, Shape, Tensor, Var};
+use candle_nn::init::NormalOrUniform;
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder, VarMap};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+
+#[derive(Clone)]
+pub struct Params {
+    pub varmap: VarMap,
+    rng: Arc<Mutex<ChaCha8Rng>>,
+}
+
+impl Params {
+    pub fn new(seed: u64) -> Self {
+        Params { varmap: VarMap::new(), rng: Arc::new(Mutex::new(ChaCha8Rng::seed_from_u64(seed))) }
+    }
+
+    /// A VarBuilder over these parameters (f32, on `device`).
+    pub fn builder(&self, device: &Device) -> VarBuilder<'static> {
+        VarBuilder::from_backend(Box::new(self.clone()), DType::F32, device.clone())
+    }
+
+    /// All variables, sorted by name.
+    pub fn vars(&self) -> Vec<(String, Var)> {
+        let data = self.varmap.data().lock().unwrap();
+        let mut vars: Vec<_> = data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars
+    }
+
+    fn draw(&self, shape: &Shape, init: Init, device: &Device) -> Result<Tensor> {
+        let n = shape.elem_count();
+        let mut rng = self.rng.lock().unwrap();
+        let (dist, a, b) = match init {
+            Init::Const(c) => return Tensor::full(c as f32, shape, device),
+            Init::Uniform { lo, up } => (NormalOrUniform::Uniform, lo, up),
+            Init::Randn { mean, stdev } => (NormalOrUniform::Normal, mean, stdev),
+            Init::Kaiming { dist, fan, non_linearity } => {
+                let std = non_linearity.gain() / (fan.for_shape(shape) as f64).sqrt();
+                match dist {
+                    NormalOrUniform::Uniform => (dist, -(3f64.sqrt()) * std, 3f64.sqrt() * std),
+                    NormalOrUniform::Normal => (dist, 0.0, std),
+                }
+            }
+        };
+        let values: Vec<f32> = match dist {
+            NormalOrUniform::Uniform => (0..n).map(|_| rng.random_range(a..b) as f32).collect(),
+            NormalOrUniform::Normal => (0..n).map(|_| (a + b * rng.sample::<f64, _>(StandardNormal)) as f32).collect(),
+        };
+        Tensor::from_vec(values, shape, device)
+    }
+}
+
+impl SimpleBackend for Params {
+    fn get(&self, shape: Shape, name: &str, init: Init, dtype: DType, device: &Device) -> Result<Tensor> {
+        if let Some(var) = self.varmap.data().lock().unwrap().get(name) {
+            if var.shape() != &shape {
+                candle_core::bail!("parameter {name}: shape {:?} was asked for, but it exists with {:?}", shape, var.shape());
+            }
+            return Ok(var.as_tensor().clone());
+        }
+        let var = Var::from_tensor(&self.draw(&shape, init, device)?.to_dtype(dtype)?)?;
+        let tensor = var.as_tensor().clone();
+        self.varmap.data().lock().unwrap().insert(name.to_string(), var);
+        Ok(tensor)
+    }
+
+    fn get_unchecked(&self, name: &str, _dtype: DType, _device: &Device) -> Result<Tensor> {
+        match self.varmap.data().lock().unwrap().get(name) {
+            Some(v) => Ok(v.as_tensor().clone()),
+            None => candle_core::bail!("parameter {name} does not exist"),
+        }
+    }
+
+    fn contains_tensor(&self, name: &str) -> bool {
+        self.varmap.data().lock().unwrap().contains_key(name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn init(seed: u64) -> Vec<f32> {
+        let p = Params::new(seed);
+        let vb = p.builder(&Device::Cpu);
+        let l = candle_nn::linear(8, 4, vb.pp("fc")).unwrap();
+        let w = l.weight().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let n = vb.get_with_hints((16,), "noise", Init::Randn { mean: 0.0, stdev: 1.0 }).unwrap();
+        w.into_iter().chain(n.to_vec1::<f32>().unwrap()).collect()
+    }
+
+    #[test]
+    fn same_seed_same_init_and_different_seeds_differ() {
+        assert_eq!(init(7), init(7));
+        assert_ne!(init(7), init(8));
+    }
+
+    #[test]
+    fn kaiming_bounds_follow_the_fan_in() {
+        let p = Params::new(0);
+        let w = p.builder(&Device::Cpu).get_with_hints((64, 100), "w", candle_nn::init::DEFAULT_KAIMING_UNIFORM).unwrap();
+        let bound = 2f32.sqrt() * 3f32.sqrt() / 10.0;
+        let max = w.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(max <= bound && max > 0.9 * bound, "max {max}, bound {bound}");
+    }
+}
