@@ -5,6 +5,7 @@ use std::process::ExitCode;
 
 use clap::{Parser, Subcommand};
 
+use ifactor_cip::bench::encdec::EncDecBench;
 use ifactor_cip::bench::env::EnvBench;
 use ifactor_cip::env::{preview, EnvOptions, OptionValue};
 use ifactor_cip::{Error, Result};
@@ -58,6 +59,42 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         action_repeat: usize,
     },
+    /// Forward and backward of each encoder and decoder layer: ours against candle's.
+    Conv {
+        #[arg(long, default_value_t = 50)]
+        batch: usize,
+        #[arg(long, default_value_t = 8)]
+        steps: usize,
+    },
+    /// One encoder-decoder train step at 16x50 and 50x50 frames (ours, candle, PyTorch).
+    Encdec {
+        /// Also run the PyTorch mirror (bench/encdec.py; see scripts/setup-bench.sh).
+        #[arg(long)]
+        peer: bool,
+        /// Also time candle's built-in convs (slow: one step).
+        #[arg(long)]
+        builtin: bool,
+        #[arg(long, default_value_t = 3)]
+        steps: usize,
+        /// Batch sizes as BxT, e.g. 16x50.
+        #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
+        sizes: Vec<String>,
+    },
+    /// The f32 GEMM peak of this machine.
+    Gemm {
+        #[arg(long, default_value_t = 1024)]
+        n: usize,
+    },
+}
+
+fn parse_size(text: &str) -> Result<(String, usize)> {
+    let bad = || Error::config("--sizes", format!("{text:?} is not BxT, e.g. 16x50"));
+    let (b, t) = text.split_once('x').ok_or_else(bad)?;
+    let (b, t): (usize, usize) = (b.parse().map_err(|_| bad())?, t.parse().map_err(|_| bad())?);
+    if b * t == 0 {
+        return Err(bad());
+    }
+    Ok((text.to_string(), b * t))
 }
 
 fn env_options(sets: &[String]) -> Result<EnvOptions> {
@@ -91,6 +128,12 @@ fn run(cli: Cli) -> Result<()> {
             let bench = EnvBench { domain: domain.into(), task: task.into(), steps, rounds, action_repeat };
             println!("{}", bench.run()?);
         }
+        Command::Bench { what: BenchCommand::Conv { batch, steps } } => println!("{}", ifactor_cip::bench::conv::run(batch, steps)?),
+        Command::Bench { what: BenchCommand::Encdec { peer, builtin, steps, sizes } } => {
+            let sizes = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
+            println!("{}", EncDecBench { sizes, steps, peer, builtin }.run()?);
+        }
+        Command::Bench { what: BenchCommand::Gemm { n } } => println!("{}", ifactor_cip::bench::gemm::run(n)),
     }
     Ok(())
 }

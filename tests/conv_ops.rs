@@ -103,3 +103,27 @@ fn input_gradient_is_skipped_for_raw_pixels() {
     assert!(grads.get(&pixels).is_none());
     assert!(grads.get(&wt).is_some());
 }
+
+#[test]
+fn fused_bias_and_relu_match_candle_composite() {
+    use ifactor_cip::encoder::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    // (transpose, batch, c_in, side, c_out, k, stride, pad)
+    for (transpose, b, ci, side, co, k, s, p) in [(false, 3, 4, 9, 5, 3, 2, 1), (true, 2, 6, 4, 3, 5, 2, 0), (false, 1, 2, 7, 4, 2, 1, 0)] {
+        let x = Var::from_tensor(&random(&[b, ci, side, side], &mut rng)).unwrap();
+        let w_shape = if transpose { [ci, co, k, k] } else { [co, ci, k, k] };
+        let w = Var::from_tensor(&random(&w_shape, &mut rng)).unwrap();
+        let bias = Var::from_tensor(&random(&[co], &mut rng)).unwrap();
+        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Activation::Relu, backend };
+        let ours = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Fast)).unwrap();
+        let theirs = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Candle)).unwrap();
+        let what = format!("fused transpose={transpose} k{k} s{s} p{p}");
+        assert_close(&format!("{what} forward"), &ours, &theirs);
+        let probe = random(ours.dims(), &mut rng);
+        let g_ours = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        let g_theirs = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+        for (name, v) in [("dx", &x), ("dw", &w), ("db", &bias)] {
+            assert_close(&format!("{what} {name}"), g_ours.get(v).unwrap(), g_theirs.get(v).unwrap());
+        }
+    }
+}

@@ -1,7 +1,10 @@
 //! `cip bench ...`: side-by-side benchmarks. Each prints a table for people and, as its last
 //! line, one JSON object with the figures and their ratios.
 
+pub mod conv;
+pub mod encdec;
 pub mod env;
+pub mod gemm;
 
 use std::time::Instant;
 

@@ -17,7 +17,7 @@
 //! input tracks no gradient (raw pixels). On other devices or dtypes the layers fall back
 //! to candle's own ops.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
@@ -82,14 +82,14 @@ impl Geometry {
     }
 }
 
-/// Unfold one big image (C_big, H, W) into columns (C_big * kh * kw, OH * OW).
-fn im2col(g: &Geometry, big: &[f32], col: &mut [f32]) {
-    let n = g.small_len();
+/// Unfold one big image (C_big, H, W) into columns: row r = (c, ki, kj) of the result holds
+/// the OH * OW input pixels that kernel tap meets, written at `col[r * row_stride..]`.
+fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize) {
     for c in 0..g.c_big {
         let plane = &big[c * g.big_len()..(c + 1) * g.big_len()];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
-                let row = &mut col[((c * g.kh + ki) * g.kw + kj) * n..][..n];
+                let row = &mut col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
                 for oy in 0..g.oh {
                     let iy = (oy * g.stride + ki) as isize - g.pad as isize;
                     let out = &mut row[oy * g.ow..(oy + 1) * g.ow];
@@ -108,15 +108,15 @@ fn im2col(g: &Geometry, big: &[f32], col: &mut [f32]) {
     }
 }
 
-/// Fold columns back onto a big image, adding overlapping contributions (the adjoint of im2col).
-fn col2im(g: &Geometry, col: &[f32], big: &mut [f32]) {
-    let n = g.small_len();
+/// Fold columns (laid out as [`im2col`] writes them) back onto a big image, adding
+/// overlapping contributions: the adjoint of im2col.
+fn col2im(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32]) {
     big.fill(0.0);
     for c in 0..g.c_big {
         let plane = &mut big[c * g.big_len()..(c + 1) * g.big_len()];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
-                let row = &col[((c * g.kh + ki) * g.kw + kj) * n..][..n];
+                let row = &col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
                 for oy in 0..g.oh {
                     let iy = (oy * g.stride + ki) as isize - g.pad as isize;
                     if iy < 0 || iy >= g.h as isize {
@@ -135,7 +135,7 @@ fn col2im(g: &Geometry, col: &[f32], big: &mut [f32]) {
     }
 }
 
-/// A row-major matrix view for `gemm`: pointer, rows, columns, and whether to read it transposed.
+/// A row-major matrix view for `gemm`.
 #[derive(Clone, Copy)]
 struct Mat {
     ptr: *const f32,
@@ -145,7 +145,7 @@ struct Mat {
 
 impl Mat {
     fn of(data: &[f32], rows: usize, cols: usize) -> Self {
-        debug_assert_eq!(data.len(), rows * cols);
+        assert_eq!(data.len(), rows * cols);
         Mat { ptr: data.as_ptr(), rows, cols }
     }
 }
@@ -154,61 +154,128 @@ impl Mat {
 fn matmul(dst: &mut [f32], accumulate: bool, a: Mat, a_t: bool, b: Mat, b_t: bool, par: Parallelism) {
     let (m, k) = if a_t { (a.cols, a.rows) } else { (a.rows, a.cols) };
     let n = if b_t { b.rows } else { b.cols };
-    debug_assert_eq!(k, if b_t { b.cols } else { b.rows });
-    debug_assert_eq!(dst.len(), m * n);
+    assert_eq!(k, if b_t { b.cols } else { b.rows });
+    assert_eq!(dst.len(), m * n);
     // Row-major strides: element (i, j) of op(a) is at i * rs + j * cs.
     let (a_rs, a_cs) = if a_t { (1, a.cols as isize) } else { (a.cols as isize, 1) };
     let (b_rs, b_cs) = if b_t { (1, b.cols as isize) } else { (b.cols as isize, 1) };
-    // SAFETY: the views cover their slices (checked by the shapes above), and dst does not
-    // alias a or b.
+    // SAFETY: the views cover their slices (checked above), and dst aliases neither.
     unsafe {
         gemm(m, n, k, dst.as_mut_ptr(), 1, n as isize, accumulate, a.ptr, a_cs, a_rs, b.ptr, b_cs, b_rs, 1.0, 1.0, false, false, false, par);
     }
 }
 
-/// Threads for the batch loop, and the parallelism left for each GEMM.
-fn split_work(batch: usize) -> (usize, Parallelism) {
+/// How the batch is cut: `per_task` samples for each parallel task, processed in groups of
+/// `group` samples whose columns sit side by side in one GEMM (small images have few
+/// columns each: 4 for the last encoder layer, 1 for the first decoder layer), and the
+/// parallelism left for each GEMM.
+struct Plan {
+    per_task: usize,
+    group: usize,
+    par: Parallelism,
+}
+
+/// Columns per GEMM that keep the kernels busy.
+const TARGET_COLUMNS: usize = 1024;
+
+fn plan(g: &Geometry) -> Plan {
     let threads = rayon::current_num_threads().max(1);
-    if batch >= threads {
-        (threads, Parallelism::None)
-    } else {
-        (1, Parallelism::Rayon(threads))
+    let per_task = g.batch.div_ceil(threads).max(1);
+    let group = TARGET_COLUMNS.div_ceil(g.small_len()).clamp(1, per_task);
+    let par = if g.batch < threads { Parallelism::Rayon(threads) } else { Parallelism::None };
+    Plan { per_task, group, par }
+}
+
+/// Run `f(first_sample, samples)` over the groups of each task, in parallel over tasks.
+fn for_groups(g: &Geometry, p: &Plan, f: impl Fn(usize, usize) + Sync) {
+    (0..g.batch.div_ceil(p.per_task)).into_par_iter().for_each(|t| {
+        let end = ((t + 1) * p.per_task).min(g.batch);
+        for first in (t * p.per_task..end).step_by(p.group) {
+            f(first, p.group.min(end - first));
+        }
+    });
+}
+
+/// Shared mutable access to disjoint parts of one output buffer from parallel tasks.
+#[derive(Clone, Copy)]
+struct Out(*mut f32, usize);
+unsafe impl Send for Out {}
+unsafe impl Sync for Out {}
+
+impl Out {
+    fn new(v: &mut [f32]) -> Self {
+        Out(v.as_mut_ptr(), v.len())
+    }
+    /// SAFETY: callers write disjoint ranges (each sample belongs to one group).
+    #[allow(clippy::mut_from_ref)]
+    unsafe fn slice(&self, start: usize, len: usize) -> &mut [f32] {
+        assert!(start + len <= self.1);
+        std::slice::from_raw_parts_mut(self.0.add(start), len)
     }
 }
 
-/// Samples per task when `batch` samples are shared by `threads`.
-fn chunk(batch: usize, threads: usize) -> usize {
-    batch.div_ceil(threads).max(1)
+/// Transpose a (rows x cols) grid of blocks of `len` floats: block (r, c) of `src` becomes
+/// block (c, r) of `dst`. It turns (samples, channels, N) into (channels, samples * N) and back.
+fn transpose_blocks(src: &[f32], rows: usize, cols: usize, len: usize, dst: &mut [f32]) {
+    for r in 0..rows {
+        for c in 0..cols {
+            dst[(c * rows + r) * len..][..len].copy_from_slice(&src[(r * cols + c) * len..][..len]);
+        }
+    }
 }
 
-/// small_b = Wm . im2col(big_b) for every sample.
-pub fn down(g: &Geometry, big: &[f32], wm: &[f32]) -> Vec<f32> {
-    let (threads, par) = split_work(g.batch);
-    let per = chunk(g.batch, threads);
-    let mut small = vec![0f32; g.batch * g.c_small * g.small_len()];
-    small.par_chunks_mut(per * g.c_small * g.small_len()).enumerate().for_each(|(t, out)| {
-        let mut col = vec![0f32; g.col_rows() * g.small_len()];
-        for (i, dst) in out.chunks_mut(g.c_small * g.small_len()).enumerate() {
-            let b = t * per + i;
-            im2col(g, &big[b * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col);
-            matmul(dst, false, Mat::of(wm, g.c_small, g.col_rows()), false, Mat::of(&col, g.col_rows(), g.small_len()), false, par);
+/// Add a per-channel bias and apply the activation, in place, on (C, len) planes.
+fn epilogue(planes: &mut [f32], len: usize, bias: Option<&[f32]>, act: Activation) {
+    for (c, plane) in planes.chunks_mut(len).enumerate() {
+        let b = bias.map_or(0.0, |b| b[c % b.len()]);
+        match act {
+            Activation::None if b != 0.0 => plane.iter_mut().for_each(|v| *v += b),
+            Activation::None => {}
+            Activation::Relu => plane.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
         }
+    }
+}
+
+/// small_b = act(Wm . im2col(big_b) + bias) for every sample.
+pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
+    let p = plan(g);
+    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
+    let mut small = vec![0f32; g.batch * cs * n];
+    let out = Out::new(&mut small);
+    for_groups(g, &p, |first, count| {
+        let cols = count * n;
+        let mut col = vec![0f32; k * cols];
+        for j in 0..count {
+            im2col(g, &big[(first + j) * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col[j * n..], cols);
+        }
+        let mut prod = vec![0f32; cs * cols];
+        matmul(&mut prod, false, Mat::of(wm, cs, k), false, Mat::of(&col, k, cols), false, p.par);
+        // SAFETY: samples first..first+count belong to this group alone.
+        let dst = unsafe { out.slice(first * cs * n, count * cs * n) };
+        transpose_blocks(&prod, cs, count, n, dst);
+        epilogue(dst, n, bias, act);
     });
     small
 }
 
-/// big_b = col2im(Wm^T . small_b) for every sample.
-pub fn up(g: &Geometry, small: &[f32], wm: &[f32]) -> Vec<f32> {
-    let (threads, par) = split_work(g.batch);
-    let per = chunk(g.batch, threads);
-    let mut big = vec![0f32; g.batch * g.c_big * g.big_len()];
-    big.par_chunks_mut(per * g.c_big * g.big_len()).enumerate().for_each(|(t, out)| {
-        let mut col = vec![0f32; g.col_rows() * g.small_len()];
-        for (i, dst) in out.chunks_mut(g.c_big * g.big_len()).enumerate() {
-            let b = t * per + i;
-            let src = &small[b * g.c_small * g.small_len()..][..g.c_small * g.small_len()];
-            matmul(&mut col, false, Mat::of(wm, g.c_small, g.col_rows()), true, Mat::of(src, g.c_small, g.small_len()), false, par);
-            col2im(g, &col, dst);
+/// big_b = act(col2im(Wm^T . small_b) + bias) for every sample.
+pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
+    let p = plan(g);
+    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
+    let big_len = g.c_big * g.big_len();
+    let mut big = vec![0f32; g.batch * big_len];
+    let out = Out::new(&mut big);
+    for_groups(g, &p, |first, count| {
+        let cols = count * n;
+        let mut gathered = vec![0f32; cs * cols];
+        transpose_blocks(&small[first * cs * n..][..count * cs * n], count, cs, n, &mut gathered);
+        let mut col = vec![0f32; k * cols];
+        matmul(&mut col, false, Mat::of(wm, cs, k), true, Mat::of(&gathered, cs, cols), false, p.par);
+        for j in 0..count {
+            // SAFETY: sample first + j belongs to this group alone.
+            let dst = unsafe { out.slice((first + j) * big_len, big_len) };
+            col2im(g, &col[j * n..], cols, dst);
+            epilogue(dst, g.big_len(), bias, act);
         }
     });
     big
@@ -216,26 +283,72 @@ pub fn up(g: &Geometry, small: &[f32], wm: &[f32]) -> Vec<f32> {
 
 /// dWm = sum_b small_b . im2col(big_b)^T, shape (C_small, C_big * kh * kw).
 pub fn weight_grad(g: &Geometry, big: &[f32], small: &[f32]) -> Vec<f32> {
-    let (threads, par) = split_work(g.batch);
-    let per = chunk(g.batch, threads);
-    let partials: Vec<Vec<f32>> = (0..g.batch.div_ceil(per))
+    let p = plan(g);
+    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
+    let tasks = g.batch.div_ceil(p.per_task);
+    let partials: Vec<Vec<f32>> = (0..tasks)
         .into_par_iter()
         .map(|t| {
             let mut acc = vec![0f32; g.weight_len()];
-            let mut col = vec![0f32; g.col_rows() * g.small_len()];
-            for b in t * per..((t + 1) * per).min(g.batch) {
-                im2col(g, &big[b * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col);
-                let s = &small[b * g.c_small * g.small_len()..][..g.c_small * g.small_len()];
-                matmul(&mut acc, b > t * per, Mat::of(s, g.c_small, g.small_len()), false, Mat::of(&col, g.col_rows(), g.small_len()), true, par);
+            let end = ((t + 1) * p.per_task).min(g.batch);
+            for (i, first) in (t * p.per_task..end).step_by(p.group).enumerate() {
+                let count = p.group.min(end - first);
+                let cols = count * n;
+                let mut col = vec![0f32; k * cols];
+                for j in 0..count {
+                    im2col(g, &big[(first + j) * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col[j * n..], cols);
+                }
+                let mut gathered = vec![0f32; cs * cols];
+                transpose_blocks(&small[first * cs * n..][..count * cs * n], count, cs, n, &mut gathered);
+                matmul(&mut acc, i > 0, Mat::of(&gathered, cs, cols), false, Mat::of(&col, k, cols), true, p.par);
             }
             acc
         })
         .collect();
     let mut total = partials[0].clone();
-    for p in &partials[1..] {
-        total.iter_mut().zip(p).for_each(|(t, v)| *t += v);
+    for part in &partials[1..] {
+        total.iter_mut().zip(part).for_each(|(t, v)| *t += v);
     }
     total
+}
+
+/// The activation fused into a conv layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    None,
+    Relu,
+}
+
+/// g = dy where the layer's ReLU output y was positive, else 0.
+fn relu_grad(dy: &[f32], y: &[f32]) -> Vec<f32> {
+    let mut g = vec![0f32; dy.len()];
+    g.par_chunks_mut(1 << 16).zip(dy.par_chunks(1 << 16).zip(y.par_chunks(1 << 16))).for_each(|(g, (dy, y))| {
+        for ((g, &d), &y) in g.iter_mut().zip(dy).zip(y) {
+            *g = if y > 0.0 { d } else { 0.0 };
+        }
+    });
+    g
+}
+
+/// Per-channel sums of (B, C, len): the bias gradient.
+fn channel_sums(g: &[f32], c: usize, len: usize) -> Vec<f32> {
+    let per_sample = c * len;
+    let partial = g
+        .par_chunks(per_sample * 16)
+        .map(|chunk| {
+            let mut acc = vec![0f32; c];
+            for sample in chunk.chunks(per_sample) {
+                for (a, plane) in acc.iter_mut().zip(sample.chunks(len)) {
+                    *a += plane.iter().sum::<f32>();
+                }
+            }
+            acc
+        })
+        .reduce(|| vec![0f32; c], |mut a, b| {
+            a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
+            a
+        });
+    partial
 }
 
 fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
@@ -244,105 +357,175 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
     Ok(&data[start..end])
 }
 
-/// Which of the three kernels an op runs, on which operands.
+/// The pieces of a backward pass, each a candle op without a backward of its own.
 #[derive(Debug, Clone, Copy)]
-enum Kernel {
-    /// lhs = big images, rhs = weight.
+enum Piece {
+    /// (big images, weight) -> small images.
     Down,
-    /// lhs = small images, rhs = weight.
+    /// (small images, weight) -> big images.
     Up,
-    /// lhs = big images, rhs = small images.
+    /// (big images, small images) -> weight gradient.
     WeightGrad,
+    /// (output gradient, ReLU output) -> gradient before the ReLU.
+    ReluGrad,
 }
 
-/// One kernel as a candle op without a backward pass, used inside the backward passes.
-struct KernelOp {
+struct PieceOp {
     g: Geometry,
-    kernel: Kernel,
-    name: &'static str,
+    piece: Piece,
 }
 
-impl CustomOp2 for KernelOp {
+impl CustomOp2 for PieceOp {
     fn name(&self) -> &'static str {
-        self.name
+        match self.piece {
+            Piece::Down => "fast-conv-down",
+            Piece::Up => "fast-conv-up",
+            Piece::WeightGrad => "fast-conv-weight-grad",
+            Piece::ReluGrad => "fast-conv-relu-grad",
+        }
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (f32_slice(s1, l1, self.name)?, f32_slice(s2, l2, self.name)?);
+        let (a, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
         let g = &self.g;
-        let (out, shape) = match self.kernel {
-            Kernel::Down => (down(g, a, b), Shape::from((g.batch, g.c_small, g.oh, g.ow))),
-            Kernel::Up => (up(g, a, b), Shape::from((g.batch, g.c_big, g.h, g.w))),
-            Kernel::WeightGrad => (weight_grad(g, a, b), Shape::from((g.c_small, g.c_big, g.kh, g.kw))),
+        let (out, shape) = match self.piece {
+            Piece::Down => (down(g, a, b, None, Activation::None), Shape::from((g.batch, g.c_small, g.oh, g.ow))),
+            Piece::Up => (up(g, a, b, None, Activation::None), Shape::from((g.batch, g.c_big, g.h, g.w))),
+            Piece::WeightGrad => (weight_grad(g, a, b), Shape::from((g.c_small, g.c_big, g.kh, g.kw))),
+            Piece::ReluGrad => (relu_grad(a, b), l1.shape().clone()),
         };
         Ok((CpuStorage::F32(out), shape))
     }
 }
 
-fn kernel(g: Geometry, k: Kernel, a: &Tensor, b: &Tensor, name: &'static str) -> Result<Tensor> {
-    a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &KernelOp { g, kernel: k, name })
+fn piece(g: Geometry, p: Piece, a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &PieceOp { g, piece: p })
 }
 
-/// conv2d with its own backward. lhs = x (B, C_in, H, W), rhs = weight (C_out, C_in, kh, kw).
-struct Conv2dOp {
-    g: Geometry,
-}
+struct BiasGradOp;
 
-impl CustomOp2 for Conv2dOp {
+impl CustomOp1 for BiasGradOp {
     fn name(&self) -> &'static str {
-        "fast-conv2d"
+        "fast-conv-bias-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        KernelOp { g: self.g, kernel: Kernel::Down, name: self.name() }.cpu_fwd(s1, l1, s2, l2)
-    }
-
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dx = if x.track_op() { Some(kernel(self.g, Kernel::Up, dy, w, "fast-conv2d-dx")?) } else { None };
-        let dw = kernel(self.g, Kernel::WeightGrad, x, dy, "fast-conv2d-dw")?;
-        Ok((dx, Some(dw)))
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (_, c, h, w) = l.shape().dims4()?;
+        Ok((CpuStorage::F32(channel_sums(f32_slice(s, l, self.name())?, c, h * w)), Shape::from(c)))
     }
 }
 
-/// conv_transpose2d with its own backward. lhs = x (B, C_in, H, W), rhs = weight (C_in, C_out, kh, kw).
-struct ConvTranspose2dOp {
+/// A conv (`transpose = false`: big -> small) or transposed conv (small -> big) layer with
+/// bias and activation fused: y = act(conv(x, w) + b). Operands: x, weight, bias.
+struct ConvOp {
     g: Geometry,
+    transpose: bool,
+    act: Activation,
 }
 
-impl CustomOp2 for ConvTranspose2dOp {
+impl CustomOp3 for ConvOp {
     fn name(&self) -> &'static str {
-        "fast-conv-transpose2d"
+        if self.transpose {
+            "fast-conv-transpose2d"
+        } else {
+            "fast-conv2d"
+        }
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        KernelOp { g: self.g, kernel: Kernel::Up, name: self.name() }.cpu_fwd(s1, l1, s2, l2)
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, w, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?, f32_slice(s3, l3, self.name())?);
+        let g = &self.g;
+        let (out, shape) = if self.transpose {
+            (up(g, x, w, Some(b), self.act), Shape::from((g.batch, g.c_big, g.h, g.w)))
+        } else {
+            (down(g, x, w, Some(b), self.act), Shape::from((g.batch, g.c_small, g.oh, g.ow)))
+        };
+        Ok((CpuStorage::F32(out), shape))
     }
 
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dx = if x.track_op() { Some(kernel(self.g, Kernel::Down, dy, w, "fast-conv-transpose2d-dx")?) } else { None };
-        let dw = kernel(self.g, Kernel::WeightGrad, dy, x, "fast-conv-transpose2d-dw")?;
-        Ok((dx, Some(dw)))
+    fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = self.g;
+        let dy = match self.act {
+            Activation::Relu => piece(g, Piece::ReluGrad, dy, y)?,
+            Activation::None => dy.contiguous()?,
+        };
+        let db = dy.apply_op1_no_bwd(&BiasGradOp)?;
+        let (dx, dw) = if self.transpose {
+            let dx = if x.track_op() { Some(piece(g, Piece::Down, &dy, w)?) } else { None };
+            (dx, piece(g, Piece::WeightGrad, &dy, x)?)
+        } else {
+            let dx = if x.track_op() { Some(piece(g, Piece::Up, &dy, w)?) } else { None };
+            (dx, piece(g, Piece::WeightGrad, x, &dy)?)
+        };
+        Ok((dx, Some(dw), Some(db)))
     }
 }
 
-fn use_fast_path(x: &Tensor, w: &Tensor) -> bool {
-    x.device().is_cpu() && x.dtype() == DType::F32 && w.dtype() == DType::F32
+/// Which implementation a layer runs: ours (on CPU f32; elsewhere candle's) or candle's.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ConvBackend {
+    #[default]
+    Fast,
+    Candle,
+}
+
+/// A conv layer's settings.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvSpec {
+    pub stride: usize,
+    pub pad: usize,
+    pub transpose: bool,
+    pub act: Activation,
+    pub backend: ConvBackend,
+}
+
+/// y = act(conv(x, weight) + bias) for conv2d (weight (C_out, C_in, kh, kw)) or
+/// conv_transpose2d (weight (C_in, C_out, kh, kw)); x is (B, C_in, H, W).
+pub fn conv_layer(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Result<Tensor> {
+    let fast = spec.backend == ConvBackend::Fast && x.device().is_cpu() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
+    if !fast {
+        let y = if spec.transpose {
+            x.conv_transpose2d(weight, spec.pad, 0, spec.stride, 1)?
+        } else {
+            x.conv2d(weight, spec.pad, spec.stride, 1, 1)?
+        };
+        let y = match bias {
+            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
+            None => y,
+        };
+        return match spec.act {
+            Activation::Relu => y.relu(),
+            Activation::None => Ok(y),
+        };
+    }
+    let g = if spec.transpose {
+        Geometry::conv_transpose(x.dims(), weight.dims(), spec.stride, spec.pad)?
+    } else {
+        Geometry::conv(x.dims(), weight.dims(), spec.stride, spec.pad)?
+    };
+    let channels = if spec.transpose { g.c_big } else { g.c_small };
+    let zeros;
+    let bias = match bias {
+        Some(b) => b,
+        None => {
+            zeros = Tensor::zeros(channels, DType::F32, x.device())?;
+            &zeros
+        }
+    };
+    x.contiguous()?.apply_op3(&weight.contiguous()?, &bias.contiguous()?, ConvOp { g, transpose: spec.transpose, act: spec.act })
+}
+
+fn plain(stride: usize, pad: usize, transpose: bool) -> ConvSpec {
+    ConvSpec { stride, pad, transpose, act: Activation::None, backend: ConvBackend::Fast }
 }
 
 /// 2-d convolution, no bias: x (B, C_in, H, W), weight (C_out, C_in, kh, kw).
 pub fn conv2d(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    if !use_fast_path(x, weight) {
-        return x.conv2d(weight, pad, stride, 1, 1);
-    }
-    let g = Geometry::conv(x.dims(), weight.dims(), stride, pad)?;
-    x.contiguous()?.apply_op2(&weight.contiguous()?, Conv2dOp { g })
+    conv_layer(x, weight, None, plain(stride, pad, false))
 }
 
 /// 2-d transposed convolution, no bias: x (B, C_in, H, W), weight (C_in, C_out, kh, kw).
 pub fn conv_transpose2d(x: &Tensor, weight: &Tensor, stride: usize, pad: usize) -> Result<Tensor> {
-    if !use_fast_path(x, weight) {
-        return x.conv_transpose2d(weight, pad, 0, stride, 1);
-    }
-    let g = Geometry::conv_transpose(x.dims(), weight.dims(), stride, pad)?;
-    x.contiguous()?.apply_op2(&weight.contiguous()?, ConvTranspose2dOp { g })
+    conv_layer(x, weight, None, plain(stride, pad, true))
 }

@@ -1,0 +1,143 @@
+//! `cip bench encdec`: one train step of the pixel encoder and decoder (reconstruction loss,
+//! backward, gradient clipping at 100, Adam), ours against candle's built-in convs and a
+//! PyTorch mirror (`bench/encdec.py`) with the same shapes and thread count, in one run.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use candle_core::{Device, Module, Tensor};
+use rand::{Rng, SeedableRng};
+use serde_json::{json, Value};
+
+use crate::encoder::conv::ConvBackend;
+use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelConfig, PixelDecoder, PixelEncoder};
+use crate::env::venv;
+use crate::error::{Error, Result};
+use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
+use crate::train::params::Params;
+
+/// Multiply-accumulates of one forward pass per frame, for the default shapes.
+pub fn forward_macs(cfg: &PixelConfig) -> (f64, f64) {
+    let d = cfg.depth;
+    let enc_ch = [3, d, 2 * d, 4 * d, 8 * d];
+    let (mut side, mut macs, mut first) = (64usize, 0f64, 0f64);
+    for (i, &k) in cfg.encoder_kernels.iter().enumerate() {
+        let out = (side - k) / 2 + 1;
+        let m = (out * out * enc_ch[i + 1] * enc_ch[i] * k * k) as f64;
+        if i == 0 {
+            first = m;
+        }
+        macs += m;
+        side = out;
+    }
+    let dec_ch = [32 * d, 4 * d, 2 * d, d, 3];
+    macs += (32 * d * 32 * d) as f64;
+    let mut side = 1usize;
+    for (i, &k) in cfg.decoder_kernels.iter().enumerate() {
+        macs += (side * side * dec_ch[i] * dec_ch[i + 1] * k * k) as f64;
+        side = (side - 1) * 2 + k;
+    }
+    (macs, first)
+}
+
+/// FLOPs of one train step on `batch` frames: forward, input and weight gradients (the
+/// first layer's input gradient is skipped).
+pub fn train_flops(cfg: &PixelConfig, batch: usize) -> f64 {
+    let (macs, first) = forward_macs(cfg);
+    2.0 * batch as f64 * (3.0 * macs - first)
+}
+
+fn random_frames(batch: usize) -> Result<Tensor> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let bytes: Vec<u8> = (0..batch * 64 * 64 * 3).map(|_| rng.random()).collect();
+    Ok(Tensor::from_vec(bytes, (batch, 64, 64, 3), &Device::Cpu)?)
+}
+
+/// ms per train step of our model with the given conv backend.
+pub fn ours_ms(batch: usize, steps: usize, backend: ConvBackend) -> Result<f64> {
+    let cfg = PixelConfig { conv_backend: backend, ..PixelConfig::default() };
+    let params = Params::new(0);
+    let vb = params.builder(&Device::Cpu);
+    let enc = PixelEncoder::new(vb.pp("encoder"), &cfg)?;
+    let dec = PixelDecoder::new(vb.pp("decoder"), PixelEncoder::embed_dim(&cfg), &cfg)?;
+    let mut opt = Adam::new(params.vars(), AdamConfig { lr: 6e-4, eps: 1e-7, ..Default::default() })?;
+    let frames = random_frames(batch)?;
+    let mut step = || -> Result<()> {
+        let x = preprocess(&frames)?;
+        let loss = reconstruction_loss(&dec.forward(&enc.forward(&x)?)?, &x)?;
+        let mut grads = loss.backward()?;
+        let vars: Vec<_> = opt.vars().cloned().collect();
+        clip_grad_norm(&mut grads, &vars, 100.0)?;
+        opt.step(&grads)
+    };
+    step()?;
+    let start = Instant::now();
+    for _ in 0..steps {
+        step()?;
+    }
+    Ok(start.elapsed().as_secs_f64() * 1e3 / steps as f64)
+}
+
+/// The interpreter with PyTorch: `CIP_BENCH_PYTHON`, else `.venv-bench/bin/python`.
+pub fn peer_python() -> Result<PathBuf> {
+    let python = match std::env::var_os("CIP_BENCH_PYTHON") {
+        Some(p) => PathBuf::from(p),
+        None => venv::locate().map(|e| e.repo.join(".venv-bench/bin/python")).unwrap_or_else(|_| PathBuf::from(".venv-bench/bin/python")),
+    };
+    let ok = Command::new(&python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
+    if !ok {
+        return Err(Error::Msg(format!(
+            "the PyTorch peer needs an interpreter with torch: {} has none. Run `bash scripts/setup-bench.sh` \
+             (it creates .venv-bench), or point CIP_BENCH_PYTHON at a Python with torch",
+            python.display()
+        )));
+    }
+    Ok(python)
+}
+
+/// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.
+pub fn peer_ms(script: &str, args: &[String]) -> Result<f64> {
+    let python = peer_python()?;
+    let repo = venv::locate()?.repo;
+    let out = Command::new(&python).current_dir(&repo).arg(script).args(args).output().map_err(|e| Error::io(&python, e))?;
+    if !out.status.success() {
+        return Err(Error::Msg(format!("{script} failed: {}", String::from_utf8_lossy(&out.stderr))));
+    }
+    let text = String::from_utf8_lossy(&out.stdout);
+    let v: Value = serde_json::from_str(text.trim().lines().last().unwrap_or_default()).map_err(|e| Error::Msg(format!("{script} printed {text:?}: {e}")))?;
+    v["ms_per_step"].as_f64().ok_or_else(|| Error::Msg(format!("{script} printed no ms_per_step")))
+}
+
+pub struct EncDecBench {
+    /// (label, batch) pairs, e.g. ("16x50", 800).
+    pub sizes: Vec<(String, usize)>,
+    pub steps: usize,
+    pub peer: bool,
+    pub builtin: bool,
+}
+
+impl EncDecBench {
+    pub fn run(&self) -> Result<Value> {
+        let threads = rayon::current_num_threads();
+        let cfg = PixelConfig::default();
+        let mut rows = Vec::new();
+        println!("{:<8} {:>12} {:>14} {:>12} {:>8} {:>10}", "batch", "ours ms", "candle ms", "torch ms", "ratio", "GFLOP/s");
+        for (label, batch) in &self.sizes {
+            let ours = ours_ms(*batch, self.steps, ConvBackend::Fast)?;
+            let builtin = if self.builtin { Some(ours_ms(*batch, 1, ConvBackend::Candle)?) } else { None };
+            let torch = if self.peer {
+                let args = ["--batch", &batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from);
+                Some(peer_ms("bench/encdec.py", &args)?)
+            } else {
+                None
+            };
+            let gflops = train_flops(&cfg, *batch) / ours * 1e-6;
+            let ratio = torch.map(|t| ours / t);
+            let show = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+            println!("{label:<8} {ours:>12.1} {:>14} {:>12} {:>8} {gflops:>10.1}", show(builtin), show(torch), ratio.map(|r| format!("{r:.3}")).unwrap_or_else(|| "-".into()));
+            rows.push(json!({"size": label, "batch": batch, "ours_ms": ours, "candle_builtin_ms": builtin, "torch_ms": torch, "ratio": ratio, "gflops": gflops}));
+        }
+        Ok(json!({"bench": "encdec", "threads": threads, "steps": self.steps, "sizes": rows}))
+    }
+}
