@@ -9,8 +9,11 @@
 //! |---|---|---|
 //! | weight | (C_out = C_small, C_in = C_big, kh, kw) | (C_in = C_small, C_out = C_big, kh, kw) |
 //! | forward | [`down`] | [`up`] |
-//! | input gradient | [`up`] of the output gradient | [`down`] of the output gradient |
+//! | input gradient | `up` of the output gradient | `down` of the output gradient |
 //! | weight gradient | [`weight_grad`](big = x, small = dy) | [`weight_grad`](big = dy, small = x) |
+//!
+//! The backward pass computes the weight and input gradients group by group, so the columns
+//! of each group are unfolded once for both.
 //!
 //! where `down(big) = Wm . im2col(big)`, `up(small) = col2im(Wm^T . small)` and
 //! `weight_grad = sum_b small_b . im2col(big_b)^T`. The input gradient is skipped when the
@@ -82,25 +85,36 @@ impl Geometry {
     }
 }
 
+/// The output columns `lo..hi` whose input column `ox * stride + tap - pad` lies inside [0, w).
+fn valid_range(tap: usize, pad: usize, stride: usize, w: usize, ow: usize) -> (usize, usize) {
+    let lo = pad.saturating_sub(tap).div_ceil(stride);
+    let hi = if w + pad > tap { ((w - 1 + pad - tap) / stride + 1).min(ow) } else { 0 };
+    (lo.min(hi), hi)
+}
+
 /// Unfold one big image (C_big, H, W) into columns: row r = (c, ki, kj) of the result holds
 /// the OH * OW input pixels that kernel tap meets, written at `col[r * row_stride..]`.
 fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize) {
+    let (s, pad) = (g.stride, g.pad);
     for c in 0..g.c_big {
         let plane = &big[c * g.big_len()..(c + 1) * g.big_len()];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &mut col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
-                for oy in 0..g.oh {
-                    let iy = (oy * g.stride + ki) as isize - g.pad as isize;
-                    let out = &mut row[oy * g.ow..(oy + 1) * g.ow];
-                    if iy < 0 || iy >= g.h as isize {
+                let (lo, hi) = valid_range(kj, pad, s, g.w, g.ow);
+                for (oy, out) in row.chunks_exact_mut(g.ow).enumerate() {
+                    let iy = oy * s + ki;
+                    if iy < pad || iy - pad >= g.h || lo == hi {
                         out.fill(0.0);
                         continue;
                     }
-                    let src = &plane[iy as usize * g.w..(iy as usize + 1) * g.w];
-                    for (ox, o) in out.iter_mut().enumerate() {
-                        let ix = (ox * g.stride + kj) as isize - g.pad as isize;
-                        *o = if ix >= 0 && (ix as usize) < g.w { src[ix as usize] } else { 0.0 };
+                    out[..lo].fill(0.0);
+                    out[hi..].fill(0.0);
+                    let src = &plane[(iy - pad) * g.w + lo * s + kj - pad..];
+                    if s == 1 {
+                        out[lo..hi].copy_from_slice(&src[..hi - lo]);
+                    } else {
+                        out[lo..hi].iter_mut().zip(src.iter().step_by(s)).for_each(|(o, &v)| *o = v);
                     }
                 }
             }
@@ -111,24 +125,21 @@ fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize) {
 /// Fold columns (laid out as [`im2col`] writes them) back onto a big image, adding
 /// overlapping contributions: the adjoint of im2col.
 fn col2im(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32]) {
+    let (s, pad) = (g.stride, g.pad);
     big.fill(0.0);
     for c in 0..g.c_big {
         let plane = &mut big[c * g.big_len()..(c + 1) * g.big_len()];
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
-                for oy in 0..g.oh {
-                    let iy = (oy * g.stride + ki) as isize - g.pad as isize;
-                    if iy < 0 || iy >= g.h as isize {
+                let (lo, hi) = valid_range(kj, pad, s, g.w, g.ow);
+                for (oy, src) in row.chunks_exact(g.ow).enumerate() {
+                    let iy = oy * s + ki;
+                    if iy < pad || iy - pad >= g.h || lo == hi {
                         continue;
                     }
-                    let dst = &mut plane[iy as usize * g.w..(iy as usize + 1) * g.w];
-                    for (ox, &v) in row[oy * g.ow..(oy + 1) * g.ow].iter().enumerate() {
-                        let ix = (ox * g.stride + kj) as isize - g.pad as isize;
-                        if ix >= 0 && (ix as usize) < g.w {
-                            dst[ix as usize] += v;
-                        }
-                    }
+                    let dst = &mut plane[(iy - pad) * g.w + lo * s + kj - pad..];
+                    dst.iter_mut().step_by(s).zip(&src[lo..hi]).for_each(|(d, &v)| *d += v);
                 }
             }
         }
@@ -165,35 +176,53 @@ fn matmul(dst: &mut [f32], accumulate: bool, a: Mat, a_t: bool, b: Mat, b_t: boo
     }
 }
 
-/// How the batch is cut: `per_task` samples for each parallel task, processed in groups of
-/// `group` samples whose columns sit side by side in one GEMM (small images have few
-/// columns each: 4 for the last encoder layer, 1 for the first decoder layer), and the
+/// How the batch is cut: `tasks` parallel tasks of `per_task` samples, each processed in
+/// groups of `group` samples whose columns sit side by side in one GEMM (small images have
+/// few columns each: 4 for the last encoder layer, 1 for the first decoder layer), and the
 /// parallelism left for each GEMM.
 struct Plan {
+    tasks: usize,
     per_task: usize,
     group: usize,
     par: Parallelism,
 }
 
 /// Columns per GEMM that keep the kernels busy.
-const TARGET_COLUMNS: usize = 1024;
+const TARGET_COLUMNS: usize = 256;
 
 fn plan(g: &Geometry) -> Plan {
     let threads = rayon::current_num_threads().max(1);
     let per_task = g.batch.div_ceil(threads).max(1);
     let group = TARGET_COLUMNS.div_ceil(g.small_len()).clamp(1, per_task);
     let par = if g.batch < threads { Parallelism::Rayon(threads) } else { Parallelism::None };
-    Plan { per_task, group, par }
+    Plan { tasks: g.batch.div_ceil(per_task), per_task, group, par }
 }
 
-/// Run `f(first_sample, samples)` over the groups of each task, in parallel over tasks.
-fn for_groups(g: &Geometry, p: &Plan, f: impl Fn(usize, usize) + Sync) {
-    (0..g.batch.div_ceil(p.per_task)).into_par_iter().for_each(|t| {
-        let end = ((t + 1) * p.per_task).min(g.batch);
-        for first in (t * p.per_task..end).step_by(p.group) {
-            f(first, p.group.min(end - first));
-        }
-    });
+/// Buffers of one task, reused by its groups: big-image columns (K x cols) and small images
+/// laid out channel-major (C_small x cols).
+struct Scratch {
+    col: Vec<f32>,
+    small: Vec<f32>,
+}
+
+impl Plan {
+    /// Run `f(scratch, first_sample, samples)` on every group, tasks in parallel; collect
+    /// what each task's `finish` returns.
+    fn run<T: Send>(&self, g: &Geometry, init: impl Fn() -> T + Sync, f: impl Fn(&mut T, &mut Scratch, usize, usize) + Sync) -> Vec<T> {
+        (0..self.tasks)
+            .into_par_iter()
+            .map(|t| {
+                let cols = self.group * g.small_len();
+                let mut scratch = Scratch { col: vec![0f32; g.col_rows() * cols], small: vec![0f32; g.c_small * cols] };
+                let mut state = init();
+                let end = ((t + 1) * self.per_task).min(g.batch);
+                for first in (t * self.per_task..end).step_by(self.group) {
+                    f(&mut state, &mut scratch, first, self.group.min(end - first));
+                }
+                state
+            })
+            .collect()
+    }
 }
 
 /// Shared mutable access to disjoint parts of one output buffer from parallel tasks.
@@ -224,6 +253,24 @@ fn transpose_blocks(src: &[f32], rows: usize, cols: usize, len: usize, dst: &mut
     }
 }
 
+impl Geometry {
+    /// The columns of samples first..first+count of `big`, side by side: (K, count * N).
+    fn columns<'s>(&self, big: &[f32], first: usize, count: usize, col: &'s mut [f32]) -> &'s [f32] {
+        let (cols, len) = (count * self.small_len(), self.c_big * self.big_len());
+        for j in 0..count {
+            im2col(self, &big[(first + j) * len..][..len], &mut col[j * self.small_len()..], cols);
+        }
+        &col[..self.col_rows() * cols]
+    }
+
+    /// Samples first..first+count of `small`, channel-major: (C_small, count * N).
+    fn channel_major<'s>(&self, small: &[f32], first: usize, count: usize, dst: &'s mut [f32]) -> &'s [f32] {
+        let (n, cs) = (self.small_len(), self.c_small);
+        transpose_blocks(&small[first * cs * n..][..count * cs * n], count, cs, n, &mut dst[..count * cs * n]);
+        &dst[..count * cs * n]
+    }
+}
+
 /// Add a per-channel bias and apply the activation, in place, on (C, len) planes.
 fn epilogue(planes: &mut [f32], len: usize, bias: Option<&[f32]>, act: Activation) {
     for (c, plane) in planes.chunks_mut(len).enumerate() {
@@ -239,20 +286,16 @@ fn epilogue(planes: &mut [f32], len: usize, bias: Option<&[f32]>, act: Activatio
 /// small_b = act(Wm . im2col(big_b) + bias) for every sample.
 pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
     let p = plan(g);
-    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
+    let (n, cs) = (g.small_len(), g.c_small);
     let mut small = vec![0f32; g.batch * cs * n];
     let out = Out::new(&mut small);
-    for_groups(g, &p, |first, count| {
-        let cols = count * n;
-        let mut col = vec![0f32; k * cols];
-        for j in 0..count {
-            im2col(g, &big[(first + j) * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col[j * n..], cols);
-        }
-        let mut prod = vec![0f32; cs * cols];
-        matmul(&mut prod, false, Mat::of(wm, cs, k), false, Mat::of(&col, k, cols), false, p.par);
+    p.run(g, Vec::new, |prod: &mut Vec<f32>, s, first, count| {
+        let cols = g.columns(big, first, count, &mut s.col);
+        prod.resize(cs * count * n, 0.0);
+        matmul(prod, false, Mat::of(wm, cs, g.col_rows()), false, Mat::of(cols, g.col_rows(), count * n), false, p.par);
         // SAFETY: samples first..first+count belong to this group alone.
         let dst = unsafe { out.slice(first * cs * n, count * cs * n) };
-        transpose_blocks(&prod, cs, count, n, dst);
+        transpose_blocks(prod, cs, count, n, dst);
         epilogue(dst, n, bias, act);
     });
     small
@@ -261,55 +304,82 @@ pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
 /// big_b = act(col2im(Wm^T . small_b) + bias) for every sample.
 pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
     let p = plan(g);
-    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
     let big_len = g.c_big * g.big_len();
     let mut big = vec![0f32; g.batch * big_len];
     let out = Out::new(&mut big);
-    for_groups(g, &p, |first, count| {
-        let cols = count * n;
-        let mut gathered = vec![0f32; cs * cols];
-        transpose_blocks(&small[first * cs * n..][..count * cs * n], count, cs, n, &mut gathered);
-        let mut col = vec![0f32; k * cols];
-        matmul(&mut col, false, Mat::of(wm, cs, k), true, Mat::of(&gathered, cs, cols), false, p.par);
+    p.run(g, || (), |_, s, first, count| {
+        let cols = count * g.small_len();
+        let x = g.channel_major(small, first, count, &mut s.small);
+        let col = &mut s.col[..g.col_rows() * cols];
+        matmul(col, false, Mat::of(wm, g.c_small, g.col_rows()), true, Mat::of(x, g.c_small, cols), false, p.par);
         for j in 0..count {
             // SAFETY: sample first + j belongs to this group alone.
             let dst = unsafe { out.slice((first + j) * big_len, big_len) };
-            col2im(g, &col[j * n..], cols, dst);
+            col2im(g, &col[j * g.small_len()..], cols, dst);
             epilogue(dst, g.big_len(), bias, act);
         }
     });
     big
 }
 
+/// Which image gradient [`backward`] computes beside the weight gradient.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum ImageGrad {
+    None,
+    /// of the small image: down(big) (a transposed conv's input gradient).
+    Small,
+    /// of the big image: up(small) (a conv's input gradient).
+    Big,
+}
+
+/// The weight gradient dWm = sum_b small_b . im2col(big_b)^T and, sharing the columns of
+/// each group, the image gradient asked for. For a conv, big = x and small = dy; for a
+/// transposed conv, big = dy and small = x.
+fn backward(g: &Geometry, big: &[f32], small: &[f32], wm: &[f32], want: ImageGrad) -> (Vec<f32>, Vec<f32>) {
+    let p = plan(g);
+    let (n, cs, k) = (g.small_len(), g.c_small, g.col_rows());
+    let image_len = match want {
+        ImageGrad::None => 0,
+        ImageGrad::Small => g.batch * cs * n,
+        ImageGrad::Big => g.batch * g.c_big * g.big_len(),
+    };
+    let mut image = vec![0f32; image_len];
+    let out = Out::new(&mut image);
+    let partials = p.run(g, || (vec![0f32; g.weight_len()], Vec::new(), false), |(acc, prod, started), s, first, count| {
+        let cols = count * n;
+        let col = g.columns(big, first, count, &mut s.col);
+        let sm = g.channel_major(small, first, count, &mut s.small);
+        matmul(acc, *started, Mat::of(sm, cs, cols), false, Mat::of(col, k, cols), true, p.par);
+        *started = true;
+        match want {
+            ImageGrad::None => {}
+            ImageGrad::Small => {
+                prod.resize(cs * cols, 0.0);
+                matmul(prod, false, Mat::of(wm, cs, k), false, Mat::of(col, k, cols), false, p.par);
+                // SAFETY: samples first..first+count belong to this group alone.
+                transpose_blocks(prod, cs, count, n, unsafe { out.slice(first * cs * n, count * cs * n) });
+            }
+            ImageGrad::Big => {
+                let big_len = g.c_big * g.big_len();
+                prod.resize(k * cols, 0.0);
+                matmul(prod, false, Mat::of(wm, cs, k), true, Mat::of(sm, cs, cols), false, p.par);
+                for j in 0..count {
+                    // SAFETY: sample first + j belongs to this group alone.
+                    col2im(g, &prod[j * n..], cols, unsafe { out.slice((first + j) * big_len, big_len) });
+                }
+            }
+        }
+    });
+    let mut dw = partials[0].0.clone();
+    for (part, _, _) in &partials[1..] {
+        dw.iter_mut().zip(part).for_each(|(t, v)| *t += v);
+    }
+    (dw, image)
+}
+
 /// dWm = sum_b small_b . im2col(big_b)^T, shape (C_small, C_big * kh * kw).
 pub fn weight_grad(g: &Geometry, big: &[f32], small: &[f32]) -> Vec<f32> {
-    let p = plan(g);
-    let (n, k, cs) = (g.small_len(), g.col_rows(), g.c_small);
-    let tasks = g.batch.div_ceil(p.per_task);
-    let partials: Vec<Vec<f32>> = (0..tasks)
-        .into_par_iter()
-        .map(|t| {
-            let mut acc = vec![0f32; g.weight_len()];
-            let end = ((t + 1) * p.per_task).min(g.batch);
-            for (i, first) in (t * p.per_task..end).step_by(p.group).enumerate() {
-                let count = p.group.min(end - first);
-                let cols = count * n;
-                let mut col = vec![0f32; k * cols];
-                for j in 0..count {
-                    im2col(g, &big[(first + j) * g.c_big * g.big_len()..][..g.c_big * g.big_len()], &mut col[j * n..], cols);
-                }
-                let mut gathered = vec![0f32; cs * cols];
-                transpose_blocks(&small[first * cs * n..][..count * cs * n], count, cs, n, &mut gathered);
-                matmul(&mut acc, i > 0, Mat::of(&gathered, cs, cols), false, Mat::of(&col, k, cols), true, p.par);
-            }
-            acc
-        })
-        .collect();
-    let mut total = partials[0].clone();
-    for part in &partials[1..] {
-        total.iter_mut().zip(part).for_each(|(t, v)| *t += v);
-    }
-    total
+    backward(g, big, small, &[], ImageGrad::None).0
 }
 
 /// The activation fused into a conv layer.
@@ -357,49 +427,39 @@ fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]>
     Ok(&data[start..end])
 }
 
-/// The pieces of a backward pass, each a candle op without a backward of its own.
-#[derive(Debug, Clone, Copy)]
-enum Piece {
-    /// (big images, weight) -> small images.
-    Down,
-    /// (small images, weight) -> big images.
-    Up,
-    /// (big images, small images) -> weight gradient.
-    WeightGrad,
-    /// (output gradient, ReLU output) -> gradient before the ReLU.
-    ReluGrad,
-}
+/// (output gradient, ReLU output) -> the gradient before the ReLU. No backward of its own.
+struct ReluGradOp;
 
-struct PieceOp {
-    g: Geometry,
-    piece: Piece,
-}
-
-impl CustomOp2 for PieceOp {
+impl CustomOp2 for ReluGradOp {
     fn name(&self) -> &'static str {
-        match self.piece {
-            Piece::Down => "fast-conv-down",
-            Piece::Up => "fast-conv-up",
-            Piece::WeightGrad => "fast-conv-weight-grad",
-            Piece::ReluGrad => "fast-conv-relu-grad",
-        }
+        "fast-conv-relu-grad"
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
-        let g = &self.g;
-        let (out, shape) = match self.piece {
-            Piece::Down => (down(g, a, b, None, Activation::None), Shape::from((g.batch, g.c_small, g.oh, g.ow))),
-            Piece::Up => (up(g, a, b, None, Activation::None), Shape::from((g.batch, g.c_big, g.h, g.w))),
-            Piece::WeightGrad => (weight_grad(g, a, b), Shape::from((g.c_small, g.c_big, g.kh, g.kw))),
-            Piece::ReluGrad => (relu_grad(a, b), l1.shape().clone()),
-        };
-        Ok((CpuStorage::F32(out), shape))
+        let (dy, y) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
+        Ok((CpuStorage::F32(relu_grad(dy, y)), l1.shape().clone()))
     }
 }
 
-fn piece(g: Geometry, p: Piece, a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    a.contiguous()?.apply_op2_no_bwd(&b.contiguous()?, &PieceOp { g, piece: p })
+/// (big, small, weight) -> the weight gradient followed by the image gradient asked for,
+/// flattened into one buffer ([`backward`]). No backward of its own.
+struct BackwardOp {
+    g: Geometry,
+    want: ImageGrad,
+}
+
+impl CustomOp3 for BackwardOp {
+    fn name(&self) -> &'static str {
+        "fast-conv-backward"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (big, small, w) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?, f32_slice(s3, l3, self.name())?);
+        let (mut both, image) = backward(&self.g, big, small, w, self.want);
+        both.extend_from_slice(&image);
+        let len = both.len();
+        Ok((CpuStorage::F32(both), Shape::from(len)))
+    }
 }
 
 struct BiasGradOp;
@@ -446,17 +506,19 @@ impl CustomOp3 for ConvOp {
     fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = self.g;
         let dy = match self.act {
-            Activation::Relu => piece(g, Piece::ReluGrad, dy, y)?,
+            Activation::Relu => dy.contiguous()?.apply_op2_no_bwd(&y.contiguous()?, &ReluGradOp)?,
             Activation::None => dy.contiguous()?,
         };
         let db = dy.apply_op1_no_bwd(&BiasGradOp)?;
-        let (dx, dw) = if self.transpose {
-            let dx = if x.track_op() { Some(piece(g, Piece::Down, &dy, w)?) } else { None };
-            (dx, piece(g, Piece::WeightGrad, &dy, x)?)
-        } else {
-            let dx = if x.track_op() { Some(piece(g, Piece::Up, &dy, w)?) } else { None };
-            (dx, piece(g, Piece::WeightGrad, x, &dy)?)
+        let (want, big, small) = match (self.transpose, x.track_op()) {
+            (false, true) => (ImageGrad::Big, x, &dy),
+            (true, true) => (ImageGrad::Small, &dy, x),
+            (false, false) => (ImageGrad::None, x, &dy),
+            (true, false) => (ImageGrad::None, &dy, x),
         };
+        let both = big.contiguous()?.apply_op3_no_bwd(&small.contiguous()?, &w.contiguous()?, &BackwardOp { g, want })?;
+        let dw = both.narrow(0, 0, g.weight_len())?.reshape(w.shape())?;
+        let dx = if want == ImageGrad::None { None } else { Some(both.narrow(0, g.weight_len(), x.elem_count())?.reshape(x.shape())?) };
         Ok((dx, Some(dw), Some(db)))
     }
 }
