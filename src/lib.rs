@@ -6,6 +6,8 @@ pub mod bench;
 pub mod encoder;
 pub mod env;
 pub mod error;
+pub mod nn;
+pub mod world_model;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -76,6 +76,9 @@ enum BenchCommand {
         builtin: bool,
         #[arg(long, default_value_t = 3)]
         steps: usize,
+        /// Alternating rounds of ours and PyTorch; the best of each is reported.
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
         /// Batch sizes as BxT, e.g. 16x50.
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
@@ -129,9 +132,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", bench.run()?);
         }
         Command::Bench { what: BenchCommand::Conv { batch, steps } } => println!("{}", ifactor_cip::bench::conv::run(batch, steps)?),
-        Command::Bench { what: BenchCommand::Encdec { peer, builtin, steps, sizes } } => {
+        Command::Bench { what: BenchCommand::Encdec { peer, builtin, steps, rounds, sizes } } => {
             let sizes = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
-            println!("{}", EncDecBench { sizes, steps, peer, builtin }.run()?);
+            println!("{}", EncDecBench { sizes, steps, rounds, peer, builtin }.run()?);
         }
         Command::Bench { what: BenchCommand::Gemm { n } } => println!("{}", ifactor_cip::bench::gemm::run(n)),
     }

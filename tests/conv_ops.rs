@@ -19,6 +19,17 @@ fn assert_close(what: &str, ours: &Tensor, theirs: &Tensor) {
     assert!(worst <= 1e-4, "{what}: max relative error {worst}");
 }
 
+/// Forward outputs agree, and so do the gradients of sum(y * probe) for every variable.
+fn compare(what: &str, vars: &[&Var], ours: &Tensor, theirs: &Tensor, rng: &mut impl Rng) {
+    assert_close(&format!("{what} forward"), ours, theirs);
+    let probe = random(ours.dims(), rng);
+    let g_ours = (ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+    let g_theirs = (theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
+    for (i, v) in vars.iter().enumerate() {
+        assert_close(&format!("{what} gradient {i}"), g_ours.get(v).unwrap(), g_theirs.get(v).unwrap());
+    }
+}
+
 /// (batch, c_in, h, w, c_out, k, stride, pad)
 const CASES: &[(usize, usize, usize, usize, usize, usize, usize, usize)] = &[
     (1, 3, 64, 64, 32, 4, 2, 0),
@@ -34,15 +45,8 @@ fn conv2d_matches_candle_forward_and_gradients() {
     for &(b, ci, h, w, co, k, s, p) in CASES {
         let x = Var::from_tensor(&random(&[b, ci, h, w], &mut rng)).unwrap();
         let wt = Var::from_tensor(&random(&[co, ci, k, k], &mut rng)).unwrap();
-        let ours = conv2d(&x, &wt, s, p).unwrap();
-        let theirs = x.conv2d(&wt, p, s, 1, 1).unwrap();
         let what = format!("conv2d {b}x{ci}x{h}x{w} k{k} s{s} p{p}");
-        assert_close(&format!("{what} forward"), &ours, &theirs);
-        let probe = random(ours.dims(), &mut rng);
-        let g_ours = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_theirs = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        assert_close(&format!("{what} dx"), g_ours.get(&x).unwrap(), g_theirs.get(&x).unwrap());
-        assert_close(&format!("{what} dw"), g_ours.get(&wt).unwrap(), g_theirs.get(&wt).unwrap());
+        compare(&what, &[&x, &wt], &conv2d(&x, &wt, s, p).unwrap(), &x.conv2d(&wt, p, s, 1, 1).unwrap(), &mut rng);
     }
 }
 
@@ -54,15 +58,8 @@ fn conv_transpose2d_matches_candle_forward_and_gradients() {
     for (b, ci, h, w, co, k, s) in cases {
         let x = Var::from_tensor(&random(&[b, ci, h, w], &mut rng)).unwrap();
         let wt = Var::from_tensor(&random(&[ci, co, k, k], &mut rng)).unwrap();
-        let ours = conv_transpose2d(&x, &wt, s, 0).unwrap();
-        let theirs = x.conv_transpose2d(&wt, 0, 0, s, 1).unwrap();
         let what = format!("conv_transpose2d {b}x{ci}x{h}x{w} k{k} s{s}");
-        assert_close(&format!("{what} forward"), &ours, &theirs);
-        let probe = random(ours.dims(), &mut rng);
-        let g_ours = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_theirs = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        assert_close(&format!("{what} dx"), g_ours.get(&x).unwrap(), g_theirs.get(&x).unwrap());
-        assert_close(&format!("{what} dw"), g_ours.get(&wt).unwrap(), g_theirs.get(&wt).unwrap());
+        compare(&what, &[&x, &wt], &conv_transpose2d(&x, &wt, s, 0).unwrap(), &x.conv_transpose2d(&wt, 0, 0, s, 1).unwrap(), &mut rng);
     }
 }
 
@@ -115,15 +112,8 @@ fn fused_bias_and_relu_match_candle_composite() {
         let w = Var::from_tensor(&random(&w_shape, &mut rng)).unwrap();
         let bias = Var::from_tensor(&random(&[co], &mut rng)).unwrap();
         let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Activation::Relu, backend };
-        let ours = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Fast)).unwrap();
-        let theirs = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Candle)).unwrap();
         let what = format!("fused transpose={transpose} k{k} s{s} p{p}");
-        assert_close(&format!("{what} forward"), &ours, &theirs);
-        let probe = random(ours.dims(), &mut rng);
-        let g_ours = (&ours * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        let g_theirs = (&theirs * &probe).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("dx", &x), ("dw", &w), ("db", &bias)] {
-            assert_close(&format!("{what} {name}"), g_ours.get(v).unwrap(), g_theirs.get(v).unwrap());
-        }
+        let ours = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Fast)).unwrap();
+        compare(&what, &[&x, &w, &bias], &ours, &conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Candle)).unwrap(), &mut rng);
     }
 }

@@ -113,6 +113,8 @@ pub struct EncDecBench {
     /// (label, batch) pairs, e.g. ("16x50", 800).
     pub sizes: Vec<(String, usize)>,
     pub steps: usize,
+    /// Alternating rounds of ours and the peer; each figure is the best round.
+    pub rounds: usize,
     pub peer: bool,
     pub builtin: bool,
 }
@@ -124,20 +126,22 @@ impl EncDecBench {
         let mut rows = Vec::new();
         println!("{:<8} {:>12} {:>14} {:>12} {:>8} {:>10}", "batch", "ours ms", "candle ms", "torch ms", "ratio", "GFLOP/s");
         for (label, batch) in &self.sizes {
-            let ours = ours_ms(*batch, self.steps, ConvBackend::Fast)?;
+            let args = ["--batch", &batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from);
+            let (mut ours, mut torch) = (f64::MAX, None::<f64>);
+            for _ in 0..self.rounds.max(1) {
+                ours = ours.min(ours_ms(*batch, self.steps, ConvBackend::Fast)?);
+                if self.peer {
+                    let t = peer_ms("bench/encdec.py", &args)?;
+                    torch = Some(torch.map_or(t, |best| best.min(t)));
+                }
+            }
             let builtin = if self.builtin { Some(ours_ms(*batch, 1, ConvBackend::Candle)?) } else { None };
-            let torch = if self.peer {
-                let args = ["--batch", &batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from);
-                Some(peer_ms("bench/encdec.py", &args)?)
-            } else {
-                None
-            };
             let gflops = train_flops(&cfg, *batch) / ours * 1e-6;
             let ratio = torch.map(|t| ours / t);
             let show = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
             println!("{label:<8} {ours:>12.1} {:>14} {:>12} {:>8} {gflops:>10.1}", show(builtin), show(torch), ratio.map(|r| format!("{r:.3}")).unwrap_or_else(|| "-".into()));
             rows.push(json!({"size": label, "batch": batch, "ours_ms": ours, "candle_builtin_ms": builtin, "torch_ms": torch, "ratio": ratio, "gflops": gflops}));
         }
-        Ok(json!({"bench": "encdec", "threads": threads, "steps": self.steps, "sizes": rows}))
+        Ok(json!({"bench": "encdec", "threads": threads, "steps": self.steps, "rounds": self.rounds, "sizes": rows}))
     }
 }

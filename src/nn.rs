@@ -1,0 +1,128 @@
+//! Small building blocks shared by the world model, the actor-critic and SAC: an MLP, a
+//! GRU cell, and activations written with primitive ops so that gradients flow through
+//! them (candle's fused softmax, layer_norm and rms_norm have no backward pass).
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+/// Activations between MLP layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Act {
+    Relu,
+    Elu,
+    Tanh,
+}
+
+impl Act {
+    pub fn apply(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Act::Relu => x.relu(),
+            Act::Elu => x.elu(1.0),
+            Act::Tanh => x.tanh(),
+        }
+    }
+}
+
+/// sigmoid(x) = (1 + tanh(x / 2)) / 2: stable, and differentiable through tanh.
+pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
+    ((x * 0.5)?.tanh()? + 1.0)? * 0.5
+}
+
+/// softplus(x) = max(x, 0) + log(1 + exp(-|x|)): stable for large |x|.
+pub fn softplus(x: &Tensor) -> Result<Tensor> {
+    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
+}
+
+/// log softmax over the last dimension, from primitive ops.
+pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
+    let max = x.max_keepdim(D::Minus1)?.detach();
+    let shifted = x.broadcast_sub(&max)?;
+    shifted.broadcast_sub(&shifted.exp()?.sum_keepdim(D::Minus1)?.log()?)
+}
+
+/// A multi-layer perceptron: `hidden` layers with `act`, then a linear output layer.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    layers: Vec<Linear>,
+    act: Act,
+}
+
+impl Mlp {
+    pub fn new(vb: VarBuilder, input: usize, hidden: &[usize], output: usize, act: Act) -> Result<Self> {
+        let sizes: Vec<usize> = std::iter::once(input).chain(hidden.iter().copied()).chain(std::iter::once(output)).collect();
+        let layers = sizes.windows(2).enumerate().map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(format!("l{i}")))).collect::<Result<_>>()?;
+        Ok(Mlp { layers, act })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let last = self.layers.len() - 1;
+        self.layers.iter().enumerate().try_fold(x.clone(), |h, (i, l)| {
+            let h = l.forward(&h)?;
+            if i < last {
+                self.act.apply(&h)
+            } else {
+                Ok(h)
+            }
+        })
+    }
+}
+
+/// A GRU cell (Cho et al. 2014): r, u = sigmoid(W [x, h]), n = tanh(W_n x + r * U_n h),
+/// h' = (1 - u) * n + u * h.
+#[derive(Debug, Clone)]
+pub struct GruCell {
+    gates: Linear,
+    input_n: Linear,
+    hidden_n: Linear,
+    hidden: usize,
+}
+
+impl GruCell {
+    pub fn new(vb: VarBuilder, input: usize, hidden: usize) -> Result<Self> {
+        Ok(GruCell {
+            gates: candle_nn::linear(input + hidden, 2 * hidden, vb.pp("gates"))?,
+            input_n: candle_nn::linear(input, hidden, vb.pp("input_n"))?,
+            hidden_n: candle_nn::linear(hidden, hidden, vb.pp("hidden_n"))?,
+            hidden,
+        })
+    }
+
+    pub fn hidden_size(&self) -> usize {
+        self.hidden
+    }
+
+    pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
+        let gates = sigmoid(&self.gates.forward(&Tensor::cat(&[x, h], D::Minus1)?)?)?;
+        let r = gates.narrow(D::Minus1, 0, self.hidden)?;
+        let u = gates.narrow(D::Minus1, self.hidden, self.hidden)?;
+        let n = (self.input_n.forward(x)? + (r * self.hidden_n.forward(h)?)?)?.tanh()?;
+        ((u.ones_like()? - &u)? * n)? + (u * h)?
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    #[test]
+    fn activations_match_their_definitions_and_have_gradients() {
+        let x = Var::new(&[-30f32, -1.0, 0.0, 2.0, 30.0], &Device::Cpu).unwrap();
+        let s = sigmoid(&x).unwrap().to_vec1::<f32>().unwrap();
+        let sp = softplus(&x).unwrap().to_vec1::<f32>().unwrap();
+        for (i, v) in [-30f32, -1.0, 0.0, 2.0, 30.0].iter().enumerate() {
+            assert!((s[i] - 1.0 / (1.0 + (-v).exp())).abs() < 1e-6);
+            assert!((sp[i] - (1.0 + v.exp()).ln().max(*v)).abs() < 1e-5, "{v}: {}", sp[i]);
+        }
+        let ls = log_softmax(&x.unsqueeze(0).unwrap()).unwrap();
+        let total: f32 = ls.exp().unwrap().sum_all().unwrap().to_scalar().unwrap();
+        assert!((total - 1.0).abs() < 1e-5);
+        let loss = (sigmoid(&x).unwrap().sum_all().unwrap() + softplus(&x).unwrap().sum_all().unwrap() + ls.narrow(1, 3, 1).unwrap().sum_all().unwrap()).unwrap();
+        let g = loss.backward().unwrap();
+        let g = g.get(&x).unwrap().to_vec1::<f32>().unwrap();
+        assert!(g.iter().all(|v| v.is_finite()) && g.iter().any(|v| *v != 0.0));
+    }
+}

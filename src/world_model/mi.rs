@@ -1,0 +1,160 @@
+//! Mutual-information estimators for the IFactor losses (DESIGN 3.4).
+//!
+//! Both rest on a variational conditional q(y | x), a small MLP fitted by maximum
+//! likelihood with its own optimiser on detached inputs ([`fit_loss`]):
+//!
+//! - [`barber_agakov`], for the terms that are maximised: I(X; Y) >= H(Y) + E[log q(y|x)]
+//!   (Barber & Agakov 2003). H(Y) does not depend on the model, so the loss uses only the
+//!   expectation.
+//! - [`club`], for the terms that are minimised: I(X; Y) <= E_p(x,y)[log q(y|x)] -
+//!   E_p(x)p(y)[log q(y|x)] (Cheng et al. 2020), the second expectation taken over y
+//!   shuffled within the batch. For a conditional MI I(Y; X | C), C is part of q's input and
+//!   only y is shuffled.
+//!
+//! On a pair of standard Gaussians with correlation rho, I = -log(1 - rho^2) / 2. With q
+//! the exact conditional N(rho x, 1 - rho^2), Barber-Agakov is tight, and CLUB equals
+//! rho^2 / (1 - rho^2): an upper bound, but not a tight one (1.78 nats against 0.51 at
+//! rho = 0.8). The tests check both against these closed forms.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use rand::seq::SliceRandom;
+
+use crate::nn::{log_softmax, softplus, Act, Mlp};
+
+/// What y is: a real vector (Gaussian q) or a one-hot discrete value (categorical q).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Target {
+    Gaussian(usize),
+    Categorical(usize),
+}
+
+/// The variational conditional q(y | x).
+#[derive(Debug, Clone)]
+pub struct Conditional {
+    net: Mlp,
+    target: Target,
+}
+
+impl Conditional {
+    pub fn new(vb: VarBuilder, x_dim: usize, target: Target, hidden: &[usize]) -> Result<Self> {
+        let out = match target {
+            Target::Gaussian(d) => 2 * d,
+            Target::Categorical(n) => n,
+        };
+        Ok(Conditional { net: Mlp::new(vb, x_dim, hidden, out, Act::Elu)?, target })
+    }
+
+    /// log q(y | x) for each row, shape (N,).
+    pub fn log_prob(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let out = self.net.forward(x)?;
+        match self.target {
+            Target::Gaussian(d) => {
+                let mean = out.narrow(D::Minus1, 0, d)?;
+                let std = (softplus(&out.narrow(D::Minus1, d, d)?)? + 1e-3)?;
+                gaussian_log_prob(y, &mean, &std)
+            }
+            Target::Categorical(_) => (log_softmax(&out)? * y)?.sum(D::Minus1),
+        }
+    }
+}
+
+/// log N(y; mean, diag(std^2)), summed over the last dimension.
+pub fn gaussian_log_prob(y: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
+    let z = ((y - mean)? / std)?;
+    let per_dim = ((z.sqr()? * -0.5)? - std.log()?)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
+    per_dim?.sum(D::Minus1)
+}
+
+/// The maximum-likelihood loss that fits q, with x and y detached: -E[log q(y|x)].
+pub fn fit_loss(q: &Conditional, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    q.log_prob(&x.detach(), &y.detach())?.mean(0)?.neg()
+}
+
+/// Barber-Agakov lower bound, less the constant H(Y): E[log q(y|x)].
+pub fn barber_agakov(q: &Conditional, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    q.log_prob(x, y)?.mean(0)
+}
+
+/// CLUB upper bound: E[log q(y|x)] - E[log q(y_perm|x)], `perm` a permutation of the rows.
+pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, perm: &Tensor) -> Result<Tensor> {
+    let joint = q.log_prob(x, y)?.mean(0)?;
+    let shuffled = q.log_prob(x, &y.index_select(perm, 0)?)?.mean(0)?;
+    joint - shuffled
+}
+
+/// A uniformly random permutation of 0..n as a u32 index tensor, from a seeded RNG.
+pub fn permutation(n: usize, rng: &mut impl rand::Rng, device: &candle_core::Device) -> Result<Tensor> {
+    let mut idx: Vec<u32> = (0..n as u32).collect();
+    idx.shuffle(rng);
+    Tensor::from_vec(idx, n, device)?.to_dtype(DType::U32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::optim::{Adam, AdamConfig};
+    use crate::train::params::Params;
+    use candle_core::Device;
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, StandardNormal};
+
+    const RHO: f64 = 0.8;
+    const DIM: usize = 2;
+
+    /// n samples of (x, y), each of DIM independent pairs with correlation RHO.
+    fn correlated(n: usize, rng: &mut impl rand::Rng) -> (Tensor, Tensor) {
+        let mut x = Vec::with_capacity(n * DIM);
+        let mut y = Vec::with_capacity(n * DIM);
+        for _ in 0..n * DIM {
+            let (a, b): (f64, f64) = (StandardNormal.sample(rng), StandardNormal.sample(rng));
+            x.push(a as f32);
+            y.push((RHO * a + (1.0 - RHO * RHO).sqrt() * b) as f32);
+        }
+        let t = |v| Tensor::from_vec(v, (n, DIM), &Device::Cpu).unwrap();
+        (t(x), t(y))
+    }
+
+    fn trained_q() -> (Conditional, rand_chacha::ChaCha8Rng) {
+        let params = Params::new(0);
+        let q = Conditional::new(params.builder(&Device::Cpu), DIM, Target::Gaussian(DIM), &[64, 64]).unwrap();
+        let mut opt = Adam::new(params.vars(), AdamConfig { lr: 3e-3, ..Default::default() }).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        for _ in 0..800 {
+            let (x, y) = correlated(256, &mut rng);
+            opt.step(&fit_loss(&q, &x, &y).unwrap().backward().unwrap()).unwrap();
+        }
+        (q, rng)
+    }
+
+    #[test]
+    fn estimators_bracket_the_mutual_information_of_correlated_gaussians() {
+        let truth = -0.5 * (1.0 - RHO * RHO).ln() * DIM as f64;
+        let entropy_y = 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln() * DIM as f64;
+        let (q, mut rng) = trained_q();
+        let (x, y) = correlated(8192, &mut rng);
+        let lower = entropy_y + barber_agakov(&q, &x, &y).unwrap().to_scalar::<f32>().unwrap() as f64;
+        let perm = permutation(8192, &mut rng, &Device::Cpu).unwrap();
+        let upper = club(&q, &x, &y, &perm).unwrap().to_scalar::<f32>().unwrap() as f64;
+        let club_at_optimum = RHO * RHO / (1.0 - RHO * RHO) * DIM as f64;
+        assert!(lower <= truth + 0.02, "Barber-Agakov {lower} above the truth {truth}");
+        assert!(truth - lower < 0.1, "Barber-Agakov {lower} not within 0.1 of {truth}");
+        assert!(upper >= truth, "CLUB {upper} below the truth {truth}");
+        assert!((upper - club_at_optimum).abs() < 0.1 * DIM as f64, "CLUB {upper}, closed form {club_at_optimum}");
+    }
+
+    #[test]
+    fn categorical_conditional_learns_a_deterministic_map() {
+        let params = Params::new(2);
+        let q = Conditional::new(params.builder(&Device::Cpu), 1, Target::Categorical(2), &[16]).unwrap();
+        let mut opt = Adam::new(params.vars(), AdamConfig { lr: 1e-2, ..Default::default() }).unwrap();
+        let x = Tensor::new(&[[-1f32], [1.0], [-2.0], [2.0]], &Device::Cpu).unwrap();
+        let y = Tensor::new(&[[1f32, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, 1.0]], &Device::Cpu).unwrap();
+        let start = fit_loss(&q, &x, &y).unwrap().to_scalar::<f32>().unwrap();
+        for _ in 0..200 {
+            opt.step(&fit_loss(&q, &x, &y).unwrap().backward().unwrap()).unwrap();
+        }
+        let end = fit_loss(&q, &x, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!(end < 0.05 && end < start / 2.0, "{start} -> {end}");
+    }
+}

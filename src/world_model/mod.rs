@@ -1,0 +1,3 @@
+//! The IFactor world model (DESIGN 3): four latent blocks, their losses, imagination.
+
+pub mod mi;
