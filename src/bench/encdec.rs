@@ -142,6 +142,8 @@ impl EncDecBench {
             println!("{label:<8} {ours:>12.1} {:>14} {:>12} {:>8} {gflops:>10.1}", show(builtin), show(torch), ratio.map(|r| format!("{r:.3}")).unwrap_or_else(|| "-".into()));
             rows.push(json!({"size": label, "batch": batch, "ours_ms": ours, "candle_builtin_ms": builtin, "torch_ms": torch, "ratio": ratio, "gflops": gflops}));
         }
-        Ok(json!({"bench": "encdec", "threads": threads, "steps": self.steps, "rounds": self.rounds, "sizes": rows}))
+        let peak = super::gemm::peak_gflops(1024, 3, gemm::Parallelism::Rayon(threads));
+        println!("f32 GEMM peak on {threads} threads: {peak:.1} GFLOP/s");
+        Ok(json!({"bench": "encdec", "threads": threads, "steps": self.steps, "rounds": self.rounds, "gemm_peak_gflops": peak, "sizes": rows}))
     }
 }
