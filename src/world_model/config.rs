@@ -1,0 +1,129 @@
+//! World-model settings (DESIGN 3). Every field is a config key under `[world_model]`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::encoder::pixel::PixelConfig;
+
+/// The four latent blocks, in this order everywhere (DESIGN 3.2).
+pub const BLOCKS: [&str; 4] = ["ar", "nr", "an", "nn"];
+pub const AR: usize = 0;
+pub const NR: usize = 1;
+pub const AN: usize = 2;
+pub const NN: usize = 3;
+
+/// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PerBlock<T> {
+    pub ar: T,
+    pub nr: T,
+    pub an: T,
+    pub nn: T,
+}
+
+impl<T: Copy> PerBlock<T> {
+    /// The value of block `i` in the order of [`BLOCKS`].
+    pub fn get(&self, i: usize) -> T {
+        [self.ar, self.nr, self.an, self.nn][i]
+    }
+
+    pub fn set(&mut self, i: usize, v: T) {
+        *[&mut self.ar, &mut self.nr, &mut self.an, &mut self.nn][i] = v;
+    }
+}
+
+/// Sizes of one block: its GRU state h and its Gaussian state z. (0, 0) switches it off.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BlockSize {
+    pub deter: usize,
+    pub stoch: usize,
+}
+
+impl BlockSize {
+    pub fn on(&self) -> bool {
+        self.deter > 0
+    }
+}
+
+/// Weight and free nats of one block's KL term.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KlWeight {
+    pub beta: f64,
+    pub free_nats: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldModelConfig {
+    /// (deter, stoch) of each block.
+    pub blocks: PerBlock<BlockSize>,
+    /// KL weight and free nats of each block.
+    pub kl: PerBlock<KlWeight>,
+    /// Hidden units of the transition, prior and posterior MLPs.
+    pub hidden: usize,
+    /// Hidden layers of the reward and continuation heads.
+    pub head_hidden: Vec<usize>,
+    /// Hidden layers of the mutual-information estimators.
+    pub estimator_hidden: Vec<usize>,
+    /// Weight of the action mutual-information terms.
+    pub lambda_a: f64,
+    /// Weight of the reward mutual-information terms.
+    pub lambda_r: f64,
+    /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
+    pub min_std: f64,
+    /// Predict episode continuation (for tasks that terminate).
+    pub continuation: bool,
+    /// Frames per update that train the per-block visualisation decoders (0: none).
+    pub vis_frames: usize,
+    pub pixels: PixelConfig,
+}
+
+impl Default for WorldModelConfig {
+    fn default() -> Self {
+        let b = |deter, stoch| BlockSize { deter, stoch };
+        let k = |beta, free_nats| KlWeight { beta, free_nats };
+        WorldModelConfig {
+            blocks: PerBlock { ar: b(120, 20), nr: b(60, 10), an: b(60, 10), nn: b(120, 20) },
+            kl: PerBlock { ar: k(1.0, 3.0), nr: k(0.25, 0.0), an: k(0.25, 0.0), nn: k(0.25, 0.0) },
+            hidden: 200,
+            head_hidden: vec![400, 400],
+            estimator_hidden: vec![128, 128],
+            lambda_a: 0.1,
+            lambda_r: 0.1,
+            min_std: 0.1,
+            continuation: false,
+            vis_frames: 64,
+            pixels: PixelConfig::default(),
+        }
+    }
+}
+
+impl WorldModelConfig {
+    /// The plain Dreamer RSSM: one block (ar) of the given sizes, the others off, no MI terms.
+    pub fn dreamer(deter: usize, stoch: usize) -> Self {
+        let off = BlockSize { deter: 0, stoch: 0 };
+        WorldModelConfig { blocks: PerBlock { ar: BlockSize { deter, stoch }, nr: off, an: off, nn: off }, lambda_a: 0.0, lambda_r: 0.0, ..Default::default() }
+    }
+
+    /// Check sizes; the message names the key.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        for (i, name) in BLOCKS.iter().enumerate() {
+            let b = self.blocks.get(i);
+            if (b.deter == 0) != (b.stoch == 0) {
+                return Err((format!("world_model.blocks.{name}"), format!("deter and stoch must both be 0 (off) or both positive, got {b:?}")));
+            }
+        }
+        if !self.blocks.ar.on() {
+            return Err(("world_model.blocks.ar".into(), "the ar block cannot be switched off".into()));
+        }
+        if self.hidden == 0 {
+            return Err(("world_model.hidden".into(), "must be positive".into()));
+        }
+        if self.min_std <= 0.0 {
+            return Err(("world_model.min_std".into(), "must be positive".into()));
+        }
+        Ok(())
+    }
+}

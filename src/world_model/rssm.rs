@@ -1,0 +1,310 @@
+//! The four-block recurrent state-space model (DESIGN 3.2).
+//!
+//! Each active block b has a GRU state h_b and a diagonal Gaussian state z_b with
+//! std = softplus(.) + min_std. Transitions (the prior p(z_b,t | h_b,t), h_b,t = GRU(x, h_b,t-1)):
+//!
+//! | block | reads z of t-1 | reads a_t-1 |
+//! |---|---|---|
+//! | ar | ar, nr | yes |
+//! | nr | ar, nr | no |
+//! | an | ar, nr, an, nn | yes |
+//! | nn | ar, nr, an, nn | no |
+//!
+//! so the reward-relevant part s^r = (ar, nr) is a closed latent MDP. The posterior
+//! q(z_t | h_t, e_t) is one MLP over all h and the frame embedding e_t, split per block.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
+use crate::nn::{softplus, GruCell};
+use crate::train::noise::Noise;
+
+/// The blocks whose z each block's transition reads, and whether it reads the action.
+const READS: [(&[usize], bool); 4] = [(&[AR, NR], true), (&[AR, NR], false), (&[AR, NR, AN, NN], true), (&[AR, NR, AN, NN], false)];
+
+/// Blocks of the reward-relevant state s^r.
+pub const REWARD_RELEVANT: &[usize] = &[AR, NR];
+
+/// A diagonal Gaussian over one block's z.
+#[derive(Debug, Clone)]
+pub struct Dist {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl Dist {
+    fn from_raw(raw: &Tensor, stoch: usize, min_std: f64) -> Result<Self> {
+        let mean = raw.narrow(D::Minus1, 0, stoch)?;
+        let std = (softplus(&raw.narrow(D::Minus1, stoch, stoch)?)? + min_std)?;
+        Ok(Dist { mean, std })
+    }
+
+    /// mean + std * eps, eps from the seeded noise source (reparameterised).
+    pub fn sample(&self, noise: &mut Noise) -> Result<Tensor> {
+        let eps = noise.normal(self.mean.shape(), self.mean.device())?;
+        &self.mean + (&self.std * eps)?
+    }
+
+    /// KL(self || other), summed over the last dimension.
+    pub fn kl(&self, other: &Dist) -> Result<Tensor> {
+        let var_ratio = (&self.std / &other.std)?.sqr()?;
+        let mahalanobis = ((&self.mean - &other.mean)? / &other.std)?.sqr()?;
+        (((var_ratio + mahalanobis)? - 1.0)? * 0.5 - (&self.std / &other.std)?.log()?)?.sum(D::Minus1)
+    }
+
+    pub fn detach(&self) -> Dist {
+        Dist { mean: self.mean.detach(), std: self.std.detach() }
+    }
+}
+
+/// The latent state: h and z of every active block, in [`Rssm::active`] order.
+#[derive(Debug, Clone)]
+pub struct State {
+    pub h: Vec<Tensor>,
+    pub z: Vec<Tensor>,
+}
+
+impl State {
+    pub fn detach(&self) -> State {
+        State { h: self.h.iter().map(Tensor::detach).collect(), z: self.z.iter().map(Tensor::detach).collect() }
+    }
+}
+
+struct Transition {
+    input: Linear,
+    gru: GruCell,
+    prior_hidden: Linear,
+    prior_out: Linear,
+}
+
+pub struct Rssm {
+    /// Ids (into [`BLOCKS`]) of the blocks that are on.
+    pub active: Vec<usize>,
+    transitions: Vec<Transition>,
+    posterior_hidden: Linear,
+    posterior_out: Linear,
+    deter: Vec<usize>,
+    stoch: Vec<usize>,
+    action_dim: usize,
+    min_std: f64,
+}
+
+impl Rssm {
+    pub fn new(vb: VarBuilder, cfg: &WorldModelConfig, embed_dim: usize, action_dim: usize) -> Result<Self> {
+        let active: Vec<usize> = (0..4).filter(|&b| cfg.blocks.get(b).on()).collect();
+        let deter: Vec<usize> = active.iter().map(|&b| cfg.blocks.get(b).deter).collect();
+        let stoch: Vec<usize> = active.iter().map(|&b| cfg.blocks.get(b).stoch).collect();
+        let mut transitions = Vec::new();
+        for (j, &b) in active.iter().enumerate() {
+            let (reads, takes_action) = READS[b];
+            let z_in: usize = active.iter().zip(&stoch).filter(|(a, _)| reads.contains(a)).map(|(_, s)| s).sum();
+            let input = z_in + if takes_action { action_dim } else { 0 };
+            let vb = vb.pp(BLOCKS[b]);
+            transitions.push(Transition {
+                input: candle_nn::linear(input, cfg.hidden, vb.pp("input"))?,
+                gru: GruCell::new(vb.pp("gru"), cfg.hidden, deter[j])?,
+                prior_hidden: candle_nn::linear(deter[j], cfg.hidden, vb.pp("prior_hidden"))?,
+                prior_out: candle_nn::linear(cfg.hidden, 2 * stoch[j], vb.pp("prior_out"))?,
+            });
+        }
+        let posterior_hidden = candle_nn::linear(deter.iter().sum::<usize>() + embed_dim, cfg.hidden, vb.pp("posterior_hidden"))?;
+        let posterior_out = candle_nn::linear(cfg.hidden, 2 * stoch.iter().sum::<usize>(), vb.pp("posterior_out"))?;
+        Ok(Rssm { active, transitions, posterior_hidden, posterior_out, deter, stoch, action_dim, min_std: cfg.min_std })
+    }
+
+    /// Position of block `b` among the active ones.
+    pub fn slot(&self, b: usize) -> Option<usize> {
+        self.active.iter().position(|&a| a == b)
+    }
+
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// Width of the feature [h, z] of the given blocks (inactive ones count 0).
+    pub fn feature_dim(&self, blocks: &[usize]) -> usize {
+        blocks.iter().filter_map(|&b| self.slot(b)).map(|j| self.deter[j] + self.stoch[j]).sum()
+    }
+
+    /// Width of z of the given blocks.
+    pub fn stoch_dim(&self, blocks: &[usize]) -> usize {
+        blocks.iter().filter_map(|&b| self.slot(b)).map(|j| self.stoch[j]).sum()
+    }
+
+    pub fn initial(&self, batch: usize, device: &candle_core::Device) -> Result<State> {
+        let zeros = |n| Tensor::zeros((batch, n), candle_core::DType::F32, device);
+        Ok(State { h: self.deter.iter().map(|&d| zeros(d)).collect::<Result<_>>()?, z: self.stoch.iter().map(|&s| zeros(s)).collect::<Result<_>>()? })
+    }
+
+    /// [h, z] of the given blocks, concatenated (None if none of them is on).
+    pub fn feature(&self, state: &State, blocks: &[usize]) -> Result<Option<Tensor>> {
+        let parts: Vec<&Tensor> = blocks.iter().filter_map(|&b| self.slot(b)).flat_map(|j| [&state.h[j], &state.z[j]]).collect();
+        if parts.is_empty() {
+            return Ok(None);
+        }
+        Tensor::cat(&parts, D::Minus1).map(Some)
+    }
+
+    /// z of the given blocks, concatenated (None if none of them is on).
+    pub fn stoch_of(&self, state: &State, blocks: &[usize]) -> Result<Option<Tensor>> {
+        let parts: Vec<&Tensor> = blocks.iter().filter_map(|&b| self.slot(b)).map(|j| &state.z[j]).collect();
+        if parts.is_empty() {
+            return Ok(None);
+        }
+        Tensor::cat(&parts, D::Minus1).map(Some)
+    }
+
+    /// The deterministic step and the priors: h_t = GRU(x(z_t-1, a_t-1), h_t-1), p(z_t | h_t).
+    pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
+        let mut hs = Vec::with_capacity(self.active.len());
+        let mut priors = Vec::with_capacity(self.active.len());
+        for (j, &b) in self.active.iter().enumerate() {
+            let (reads, takes_action) = READS[b];
+            let mut inputs: Vec<&Tensor> = self.active.iter().enumerate().filter(|(_, a)| reads.contains(a)).map(|(k, _)| &prev.z[k]).collect();
+            if takes_action {
+                inputs.push(prev_action);
+            }
+            let t = &self.transitions[j];
+            let x = t.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
+            let h = t.gru.step(&x, &prev.h[j])?;
+            let raw = t.prior_out.forward(&t.prior_hidden.forward(&h)?.elu(1.0)?)?;
+            priors.push(Dist::from_raw(&raw, self.stoch[j], self.min_std)?);
+            hs.push(h);
+        }
+        Ok((hs, priors))
+    }
+
+    /// q(z_t | h_t, e_t) for every block.
+    pub fn posterior(&self, h: &[Tensor], embed: &Tensor) -> Result<Vec<Dist>> {
+        let mut inputs: Vec<&Tensor> = h.iter().collect();
+        inputs.push(embed);
+        let raw = self.posterior_out.forward(&self.posterior_hidden.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?)?;
+        let mut offset = 0;
+        self.stoch
+            .iter()
+            .map(|&s| {
+                let mean = raw.narrow(D::Minus1, offset, s)?;
+                let std_raw = raw.narrow(D::Minus1, self.stoch.iter().sum::<usize>() + offset, s)?;
+                offset += s;
+                Ok(Dist { mean, std: (softplus(&std_raw)? + self.min_std)? })
+            })
+            .collect()
+    }
+
+    /// One imagined step under the priors of all blocks.
+    pub fn imagine(&self, prev: &State, action: &Tensor, noise: &mut Noise) -> Result<State> {
+        let (h, priors) = self.prior(prev, action)?;
+        let z = priors.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
+        Ok(State { h, z })
+    }
+}
+
+/// A posterior rollout over a sequence: per time step, the state and both distributions.
+pub struct Rollout {
+    pub states: Vec<State>,
+    pub posteriors: Vec<Vec<Dist>>,
+    pub priors: Vec<Vec<Dist>>,
+}
+
+impl Rssm {
+    /// Filter a sequence: `embeds[t]` (B, E) and `prev_actions[t]` (B, A), the action that led
+    /// to frame t (zeros at t = 0), from the zero state.
+    pub fn observe(&self, embeds: &[Tensor], prev_actions: &[Tensor], noise: &mut Noise) -> Result<Rollout> {
+        let batch = embeds[0].dim(0)?;
+        let mut state = self.initial(batch, embeds[0].device())?;
+        let mut out = Rollout { states: Vec::new(), posteriors: Vec::new(), priors: Vec::new() };
+        for (e, a) in embeds.iter().zip(prev_actions) {
+            let (h, priors) = self.prior(&state, a)?;
+            let posts = self.posterior(&h, e)?;
+            let z = posts.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
+            state = State { h, z };
+            out.states.push(state.clone());
+            out.posteriors.push(posts);
+            out.priors.push(priors);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::params::Params;
+    use candle_core::Device;
+
+    fn bits(t: &Tensor) -> Vec<u32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect()
+    }
+
+    fn setup() -> (Rssm, State, Tensor, Noise) {
+        let cfg = WorldModelConfig::default();
+        let rssm = Rssm::new(Params::new(0).builder(&Device::Cpu), &cfg, 16, 3).unwrap();
+        let mut noise = Noise::new(1);
+        let h = rssm.deter.iter().map(|&d| noise.normal(&(2, d).into(), &Device::Cpu).unwrap()).collect();
+        let z = rssm.stoch.iter().map(|&s| noise.normal(&(2, s).into(), &Device::Cpu).unwrap()).collect();
+        let action = noise.normal(&(2, 3).into(), &Device::Cpu).unwrap();
+        (rssm, State { h, z }, action, noise)
+    }
+
+    fn prior_means(rssm: &Rssm, state: &State, action: &Tensor) -> Vec<Vec<u32>> {
+        rssm.prior(state, action).unwrap().1.iter().map(|d| [bits(&d.mean), bits(&d.std)].concat()).collect()
+    }
+
+    #[test]
+    fn reward_relevant_priors_never_read_the_irrelevant_blocks() {
+        let (rssm, state, action, mut noise) = setup();
+        let before = prior_means(&rssm, &state, &action);
+        let mut perturbed = state.clone();
+        for b in [AN, NN] {
+            let j = rssm.slot(b).unwrap();
+            perturbed.z[j] = noise.normal(perturbed.z[j].shape(), &Device::Cpu).unwrap();
+            perturbed.h[j] = noise.normal(perturbed.h[j].shape(), &Device::Cpu).unwrap();
+        }
+        let after = prior_means(&rssm, &perturbed, &action);
+        for b in [AR, NR] {
+            assert_eq!(before[b], after[b], "prior of {} changed", BLOCKS[b]);
+        }
+        for b in [AN, NN] {
+            assert_ne!(before[b], after[b], "prior of {} should read the perturbed blocks", BLOCKS[b]);
+        }
+    }
+
+    #[test]
+    fn the_action_enters_only_ar_and_an() {
+        let (rssm, state, action, mut noise) = setup();
+        let before = prior_means(&rssm, &state, &action);
+        let after = prior_means(&rssm, &state, &noise.normal(action.shape(), &Device::Cpu).unwrap());
+        for b in [NR, NN] {
+            assert_eq!(before[b], after[b], "prior of {} read the action", BLOCKS[b]);
+        }
+        for b in [AR, AN] {
+            assert_ne!(before[b], after[b], "prior of {} ignores the action", BLOCKS[b]);
+        }
+    }
+
+    #[test]
+    fn a_switched_off_block_is_absent_and_dreamer_has_one_block() {
+        let cfg = WorldModelConfig::dreamer(200, 30);
+        let rssm = Rssm::new(Params::new(0).builder(&Device::Cpu), &cfg, 16, 2).unwrap();
+        assert_eq!(rssm.active, vec![AR]);
+        assert_eq!(rssm.feature_dim(&[AR, NR, AN, NN]), 230);
+        let mut noise = Noise::new(0);
+        let embeds = vec![Tensor::zeros((3, 16), candle_core::DType::F32, &Device::Cpu).unwrap(); 4];
+        let actions = vec![Tensor::zeros((3, 2), candle_core::DType::F32, &Device::Cpu).unwrap(); 4];
+        let out = rssm.observe(&embeds, &actions, &mut noise).unwrap();
+        assert_eq!(out.states.len(), 4);
+        assert_eq!(out.states[3].z[0].dims(), &[3, 30]);
+    }
+
+    #[test]
+    fn kl_of_gaussians_matches_the_closed_form() {
+        let t = |v: &[f32]| Tensor::new(v, &Device::Cpu).unwrap();
+        let q = Dist { mean: t(&[0.5, -1.0]), std: t(&[1.0, 0.5]) };
+        let p = Dist { mean: t(&[0.0, 0.0]), std: t(&[2.0, 1.0]) };
+        let kl: f32 = q.kl(&p).unwrap().to_scalar().unwrap();
+        let closed = |mq: f32, sq: f32, mp: f32, sp: f32| (sp / sq).ln() + (sq * sq + (mq - mp).powi(2)) / (2.0 * sp * sp) - 0.5;
+        assert!((kl - (closed(0.5, 1.0, 0.0, 2.0) + closed(-1.0, 0.5, 0.0, 1.0))).abs() < 1e-6);
+        assert_eq!(q.kl(&q).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    }
+}
