@@ -3,3 +3,4 @@
 pub mod noise;
 pub mod optim;
 pub mod params;
+pub mod replay;

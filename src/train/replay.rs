@@ -1,0 +1,286 @@
+//! Sequence replay for the world model (DESIGN 3.5, 7).
+//!
+//! Episodes are stored whole, frames as uint8. Step t of an episode holds the frame o_t,
+//! the action that led to it a_t-1 (zeros at t = 0), the reward of that transition r_t
+//! (0 at t = 0), and whether o_t is terminal. Windows of T steps are drawn inside one
+//! episode, so they never cross an episode boundary. Memory is bounded: past `capacity`
+//! frames, the oldest finished episodes are dropped. The buffer saves to and loads from one
+//! safetensors file.
+
+use std::collections::{HashMap, VecDeque};
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use rand::Rng;
+
+use crate::error::{Error, Result};
+
+#[derive(Debug, Clone, Default, PartialEq)]
+struct Episode {
+    frames: Vec<u8>,
+    prev_actions: Vec<f32>,
+    rewards: Vec<f32>,
+    terminal: bool,
+    open: bool,
+}
+
+impl Episode {
+    fn len(&self, frame_len: usize) -> usize {
+        self.frames.len() / frame_len
+    }
+}
+
+/// A batch of windows, B sequences of T steps.
+#[derive(Debug)]
+pub struct Batch {
+    /// (B, T, H, W, C) uint8.
+    pub obs: Tensor,
+    /// (B, T, A): the action that led to each frame (zeros at an episode's first frame).
+    pub prev_actions: Tensor,
+    /// (B, T): the reward of the transition into each frame.
+    pub rewards: Tensor,
+    /// (B, T): 0 where the frame is terminal, else 1.
+    pub cont: Tensor,
+    /// (B, T): 1 at an episode's first frame (no action or reward led there).
+    pub first: Tensor,
+}
+
+pub struct SequenceReplay {
+    obs_shape: Vec<usize>,
+    action_dim: usize,
+    capacity: usize,
+    episodes: VecDeque<Episode>,
+    frames: usize,
+}
+
+impl SequenceReplay {
+    pub fn new(obs_shape: &[usize], action_dim: usize, capacity: usize) -> Self {
+        SequenceReplay { obs_shape: obs_shape.to_vec(), action_dim, capacity, episodes: VecDeque::new(), frames: 0 }
+    }
+
+    fn frame_len(&self) -> usize {
+        self.obs_shape.iter().product()
+    }
+
+    /// Frames held.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    pub fn episodes(&self) -> usize {
+        self.episodes.len()
+    }
+
+    /// Begin an episode with its first frame; the previous one, if still open, is closed.
+    pub fn start_episode(&mut self, first: &[u8]) -> Result<()> {
+        self.check_frame(first)?;
+        if let Some(last) = self.episodes.back_mut() {
+            last.open = false;
+        }
+        self.episodes.push_back(Episode { frames: first.to_vec(), prev_actions: vec![0.0; self.action_dim], rewards: vec![0.0], terminal: false, open: true });
+        self.frames += 1;
+        self.evict();
+        Ok(())
+    }
+
+    /// Append a transition to the open episode: the action taken, its reward, the frame it led to.
+    pub fn add_step(&mut self, action: &[f32], reward: f32, next: &[u8], terminal: bool) -> Result<()> {
+        self.check_frame(next)?;
+        if action.len() != self.action_dim {
+            return Err(Error::Msg(format!("replay: action of size {}, expected {}", action.len(), self.action_dim)));
+        }
+        let ep = self.episodes.back_mut().filter(|e| e.open).ok_or_else(|| Error::Msg("replay: add_step before start_episode".into()))?;
+        ep.frames.extend_from_slice(next);
+        ep.prev_actions.extend_from_slice(action);
+        ep.rewards.push(reward);
+        ep.terminal = terminal;
+        if terminal {
+            ep.open = false;
+        }
+        self.frames += 1;
+        self.evict();
+        Ok(())
+    }
+
+    fn check_frame(&self, frame: &[u8]) -> Result<()> {
+        if frame.len() != self.frame_len() {
+            return Err(Error::Msg(format!("replay: frame of {} bytes, expected {:?}", frame.len(), self.obs_shape)));
+        }
+        Ok(())
+    }
+
+    fn evict(&mut self) {
+        let fl = self.frame_len();
+        while self.frames > self.capacity && self.episodes.len() > 1 {
+            let old = self.episodes.pop_front().expect("more than one episode");
+            self.frames -= old.len(fl);
+        }
+    }
+
+    /// Number of windows of `length` steps, over all episodes.
+    pub fn windows(&self, length: usize) -> usize {
+        let fl = self.frame_len();
+        self.episodes.iter().map(|e| (e.len(fl) + 1).saturating_sub(length)).sum()
+    }
+
+    /// `batch` windows of `length` steps, uniformly over all windows.
+    pub fn sample(&self, batch: usize, length: usize, rng: &mut impl Rng, device: &Device) -> Result<Batch> {
+        let total = self.windows(length);
+        if total == 0 {
+            return Err(Error::Msg(format!("replay: no episode has {length} frames yet")));
+        }
+        let (fl, a) = (self.frame_len(), self.action_dim);
+        let mut obs = Vec::with_capacity(batch * length * fl);
+        let (mut actions, mut rewards, mut cont, mut first) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..batch {
+            let mut k = rng.random_range(0..total);
+            let (ep, start) = self
+                .episodes
+                .iter()
+                .find_map(|e| {
+                    let n = (e.len(fl) + 1).saturating_sub(length);
+                    if k < n {
+                        Some((e, k))
+                    } else {
+                        k -= n;
+                        None
+                    }
+                })
+                .expect("k < total");
+            let end = start + length;
+            obs.extend_from_slice(&ep.frames[start * fl..end * fl]);
+            actions.extend_from_slice(&ep.prev_actions[start * a..end * a]);
+            rewards.extend_from_slice(&ep.rewards[start..end]);
+            let last = ep.len(fl) - 1;
+            cont.extend((start..end).map(|t| if ep.terminal && t == last { 0f32 } else { 1.0 }));
+            first.extend((start..end).map(|t| if t == 0 { 1f32 } else { 0.0 }));
+        }
+        let shape: Vec<usize> = [batch, length].iter().chain(&self.obs_shape).copied().collect();
+        Ok(Batch {
+            obs: Tensor::from_vec(obs, shape, device)?,
+            prev_actions: Tensor::from_vec(actions, (batch, length, a), device)?,
+            rewards: Tensor::from_vec(rewards, (batch, length), device)?,
+            cont: Tensor::from_vec(cont, (batch, length), device)?,
+            first: Tensor::from_vec(first, (batch, length), device)?,
+        })
+    }
+
+    /// Write every episode to one safetensors file (through a temporary file and a rename).
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let fl = self.frame_len();
+        let cpu = Device::Cpu;
+        let frames: Vec<u8> = self.episodes.iter().flat_map(|e| e.frames.iter().copied()).collect();
+        let n = frames.len() / fl;
+        let shape: Vec<usize> = std::iter::once(n).chain(self.obs_shape.iter().copied()).collect();
+        let mut t = HashMap::new();
+        t.insert("frames".to_string(), Tensor::from_vec(frames, shape, &cpu)?);
+        t.insert("prev_actions".into(), Tensor::from_vec(self.episodes.iter().flat_map(|e| e.prev_actions.iter().copied()).collect::<Vec<_>>(), (n, self.action_dim), &cpu)?);
+        t.insert("rewards".into(), Tensor::from_vec(self.episodes.iter().flat_map(|e| e.rewards.iter().copied()).collect::<Vec<_>>(), n, &cpu)?);
+        let ne = self.episodes.len();
+        t.insert("lengths".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.len(fl) as i64).collect::<Vec<_>>(), ne, &cpu)?);
+        t.insert("terminal".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.terminal as u8).collect::<Vec<_>>(), ne, &cpu)?);
+        t.insert("open".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.open as u8).collect::<Vec<_>>(), ne, &cpu)?);
+        t.insert("capacity".into(), Tensor::new(&[self.capacity as i64], &cpu)?);
+        let tmp = path.with_extension("safetensors.tmp");
+        candle_core::safetensors::save(&t, &tmp)?;
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+    }
+
+    /// Read a buffer written by [`SequenceReplay::save`]; its shapes must match this one's.
+    pub fn load(path: &Path, obs_shape: &[usize], action_dim: usize) -> Result<Self> {
+        let t = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Msg(format!("{}: not a replay file: {e}", path.display())))?;
+        let get = |k: &str| t.get(k).ok_or_else(|| Error::Msg(format!("{}: replay file has no {k}", path.display())));
+        let frames_t = get("frames")?;
+        if &frames_t.dims()[1..] != obs_shape || get("prev_actions")?.dim(1)? != action_dim {
+            return Err(Error::Msg(format!("{}: replay holds frames {:?} and actions {}, this run has {obs_shape:?} and {action_dim}", path.display(), &frames_t.dims()[1..], get("prev_actions")?.dim(1)?)));
+        }
+        let frames = frames_t.flatten_all()?.to_vec1::<u8>()?;
+        let actions = get("prev_actions")?.flatten_all()?.to_vec1::<f32>()?;
+        let rewards = get("rewards")?.to_vec1::<f32>()?;
+        let lengths = get("lengths")?.to_vec1::<i64>()?;
+        let terminal = get("terminal")?.to_vec1::<u8>()?;
+        let open = get("open")?.to_vec1::<u8>()?;
+        let capacity = get("capacity")?.to_dtype(DType::I64)?.to_vec1::<i64>()?[0] as usize;
+        let mut replay = SequenceReplay::new(obs_shape, action_dim, capacity);
+        let fl = replay.frame_len();
+        let mut at = 0usize;
+        for (i, &len) in lengths.iter().enumerate() {
+            let len = len as usize;
+            replay.episodes.push_back(Episode {
+                frames: frames[at * fl..(at + len) * fl].to_vec(),
+                prev_actions: actions[at * action_dim..(at + len) * action_dim].to_vec(),
+                rewards: rewards[at..at + len].to_vec(),
+                terminal: terminal[i] != 0,
+                open: open[i] != 0,
+            });
+            at += len;
+        }
+        if at * fl != frames.len() {
+            return Err(Error::Msg(format!("{}: episode lengths do not add up to the frames", path.display())));
+        }
+        replay.frames = at;
+        Ok(replay)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    /// Episodes of the given lengths (in transitions), frame bytes = episode id, t.
+    fn filled(lengths: &[usize], capacity: usize) -> SequenceReplay {
+        let mut r = SequenceReplay::new(&[2], 1, capacity);
+        for (id, &len) in lengths.iter().enumerate() {
+            r.start_episode(&[id as u8, 0]).unwrap();
+            for t in 1..=len {
+                r.add_step(&[t as f32], t as f32 * 0.5, &[id as u8, t as u8], t == len && id % 2 == 0).unwrap();
+            }
+        }
+        r
+    }
+
+    #[test]
+    fn windows_never_cross_an_episode_boundary() {
+        let r = filled(&[3, 9, 1, 12], 1000);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let b = r.sample(64, 5, &mut rng, &Device::Cpu).unwrap();
+        let obs = b.obs.to_dtype(DType::F32).unwrap().to_vec3::<f32>().unwrap();
+        let first = b.first.to_vec2::<f32>().unwrap();
+        let actions = b.prev_actions.to_vec3::<f32>().unwrap();
+        for (i, seq) in obs.iter().enumerate() {
+            let id = seq[0][0];
+            assert!(id == 1.0 || id == 3.0, "episodes shorter than the window are never drawn");
+            for (t, frame) in seq.iter().enumerate() {
+                assert_eq!(frame[0], id, "window {i} crosses into another episode");
+                if t > 0 {
+                    assert_eq!(frame[1], seq[t - 1][1] + 1.0);
+                }
+                assert_eq!(first[i][t] == 1.0, frame[1] == 0.0);
+                assert_eq!(actions[i][t][0], frame[1], "the action stored with a frame is the one that led to it");
+            }
+        }
+    }
+
+    #[test]
+    fn memory_is_bounded_by_dropping_old_episodes() {
+        let r = filled(&[10, 10, 10, 10], 25);
+        assert!(r.frames() <= 25 + 11, "{}", r.frames());
+        assert_eq!(r.episodes(), 2);
+    }
+
+    #[test]
+    fn save_then_load_gives_identical_samples() {
+        let r = filled(&[6, 8, 7], 1000);
+        let path = std::env::temp_dir().join(format!("cip-replay-{}.safetensors", std::process::id()));
+        r.save(&path).unwrap();
+        let loaded = SequenceReplay::load(&path, &[2], 1).unwrap();
+        let draw = |r: &SequenceReplay| {
+            let b = r.sample(16, 4, &mut rand_chacha::ChaCha8Rng::seed_from_u64(9), &Device::Cpu).unwrap();
+            (b.obs.flatten_all().unwrap().to_vec1::<u8>().unwrap(), b.rewards.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.cont.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+        };
+        assert_eq!(draw(&r), draw(&loaded));
+        assert!(SequenceReplay::load(&path, &[3], 1).is_err(), "a mismatched shape is refused");
+        std::fs::remove_file(path).ok();
+    }
+}
