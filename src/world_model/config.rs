@@ -78,6 +78,12 @@ pub struct WorldModelConfig {
     /// Frames per update that train the per-block visualisation decoders (0: none).
     pub vis_frames: usize,
     pub pixels: PixelConfig,
+    /// Adam learning rate, epsilon and gradient-norm clip of the model (DESIGN 3.5).
+    pub lr: f64,
+    pub adam_eps: f64,
+    pub grad_clip: f64,
+    /// Adam learning rate of the MI estimators.
+    pub estimator_lr: f64,
 }
 
 impl Default for WorldModelConfig {
@@ -96,6 +102,10 @@ impl Default for WorldModelConfig {
             continuation: false,
             vis_frames: 64,
             pixels: PixelConfig::default(),
+            lr: 6e-4,
+            adam_eps: 1e-7,
+            grad_clip: 100.0,
+            estimator_lr: 3e-4,
         }
     }
 }

@@ -1,0 +1,50 @@
+//! One world-model update: the model loss through its own Adam with gradient clipping, and
+//! the MI estimators' maximum-likelihood fit through theirs (DESIGN 3.4, 3.5).
+
+use candle_core::Device;
+
+use super::config::WorldModelConfig;
+use super::model::{Estimators, Metrics, WorldModel};
+use super::rssm::Rollout;
+use crate::error::Result;
+use crate::train::noise::Noise;
+use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
+use crate::train::params::Params;
+use crate::train::replay::Batch;
+
+pub struct WorldModelLearner {
+    pub model: WorldModel,
+    pub estimators: Estimators,
+    pub params: Params,
+    pub estimator_params: Params,
+    pub opt: Adam,
+    pub estimator_opt: Adam,
+}
+
+impl WorldModelLearner {
+    /// Model and estimators initialised from `seed` (they draw from separate streams).
+    pub fn new(cfg: &WorldModelConfig, action_dim: usize, discrete: bool, seed: u64, device: &Device) -> Result<Self> {
+        let params = Params::new(seed);
+        let model = WorldModel::new(params.builder(device).pp("world_model"), cfg, action_dim, discrete)?;
+        let estimator_params = Params::new(seed ^ 0x5eed_e571);
+        let estimators = model.estimators(estimator_params.builder(device).pp("estimators"))?;
+        let adam = |lr| AdamConfig { lr, eps: cfg.adam_eps, ..Default::default() };
+        let opt = Adam::new(params.vars(), adam(cfg.lr))?;
+        let estimator_opt = Adam::new(estimator_params.vars(), adam(cfg.estimator_lr))?;
+        Ok(WorldModelLearner { model, estimators, params, estimator_params, opt, estimator_opt })
+    }
+
+    /// One update on `batch`; returns every loss term, the gradient norm, and the rollout.
+    pub fn step(&mut self, batch: &Batch, noise: &mut Noise) -> Result<(Metrics, Rollout)> {
+        let (total, estimator_loss, mut metrics, rollout) = self.model.loss(batch, &self.estimators, noise)?;
+        let mut grads = total.backward()?;
+        let vars: Vec<_> = self.opt.vars().cloned().collect();
+        let norm = clip_grad_norm(&mut grads, &vars, self.model.cfg.grad_clip)?;
+        metrics.insert("grad_norm".into(), norm as f32);
+        self.opt.step(&grads)?;
+        if self.estimator_opt.vars().next().is_some() {
+            self.estimator_opt.step(&estimator_loss.backward()?)?;
+        }
+        Ok((metrics, rollout))
+    }
+}

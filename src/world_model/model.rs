@@ -1,0 +1,197 @@
+//! The world model's networks and its loss (DESIGN 3.3, 3.4).
+//!
+//! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)
+//!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
+//!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t)),
+//!
+//! the maximised terms by Barber-Agakov, the minimised ones by CLUB ([`super::mi`]). The
+//! conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
+//! of each window, where s_t-1 is a real posterior state.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
+use super::mi::{barber_agakov, club, fit_loss, permutation, Conditional, Target};
+use super::rssm::{Rollout, Rssm, State, REWARD_RELEVANT};
+use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
+use crate::nn::{Act, Mlp};
+use crate::train::noise::Noise;
+use crate::train::replay::Batch;
+
+/// Blocks the action can reach (controllable) and the rest.
+const CONTROLLABLE: &[usize] = &[AR, AN];
+const UNCONTROLLABLE: &[usize] = &[NR, NN];
+const REWARD_IRRELEVANT: &[usize] = &[AN, NN];
+
+/// Losses and estimates of one update, each term on its own.
+pub type Metrics = BTreeMap<String, f32>;
+
+/// The four variational conditionals of the MI terms, each present where its inputs exist.
+pub struct Estimators {
+    action_ctrl: Option<Conditional>,
+    action_unctrl: Option<Conditional>,
+    reward_rel: Option<Conditional>,
+    reward_irr: Option<Conditional>,
+}
+
+pub struct WorldModel {
+    pub cfg: WorldModelConfig,
+    pub encoder: PixelEncoder,
+    pub rssm: Rssm,
+    pub decoder: PixelDecoder,
+    pub reward: Mlp,
+    pub cont: Option<Mlp>,
+    /// One decoder per active block, on that block's detached [h, z].
+    pub vis: Vec<PixelDecoder>,
+    pub discrete: bool,
+}
+
+impl WorldModel {
+    pub fn new(vb: VarBuilder, cfg: &WorldModelConfig, action_dim: usize, discrete: bool) -> Result<Self> {
+        let encoder = PixelEncoder::new(vb.pp("encoder"), &cfg.pixels)?;
+        let rssm = Rssm::new(vb.pp("rssm"), cfg, PixelEncoder::embed_dim(&cfg.pixels), action_dim)?;
+        let full = rssm.feature_dim(&[AR, NR, AN, NN]);
+        let reward_dim = rssm.feature_dim(REWARD_RELEVANT);
+        let decoder = PixelDecoder::new(vb.pp("decoder"), full, &cfg.pixels)?;
+        let reward = Mlp::new(vb.pp("reward"), reward_dim, &cfg.head_hidden, 1, Act::Elu)?;
+        let cont = if cfg.continuation { Some(Mlp::new(vb.pp("cont"), reward_dim, &cfg.head_hidden, 1, Act::Elu)?) } else { None };
+        let vis = if cfg.vis_frames > 0 {
+            rssm.active.iter().map(|&b| PixelDecoder::new(vb.pp(format!("vis_{}", BLOCKS[b])), rssm.feature_dim(&[b]), &cfg.pixels)).collect::<Result<_>>()?
+        } else {
+            Vec::new()
+        };
+        Ok(WorldModel { cfg: cfg.clone(), encoder, rssm, decoder, reward, cont, vis, discrete })
+    }
+
+    /// The estimators, built under their own VarBuilder (they have their own optimiser).
+    pub fn estimators(&self, vb: VarBuilder) -> Result<Estimators> {
+        let r = &self.rssm;
+        let a = r.action_dim();
+        let action = if self.discrete { Target::Categorical(a) } else { Target::Gaussian(a) };
+        let full = r.feature_dim(&[AR, NR, AN, NN]);
+        let h = &self.cfg.estimator_hidden;
+        let make = |name: &str, stoch: usize, cond: usize, target| -> Result<Option<Conditional>> {
+            if stoch == 0 {
+                return Ok(None);
+            }
+            Conditional::new(vb.pp(name), stoch + cond, target, h).map(Some)
+        };
+        let (mi_a, mi_r) = (self.cfg.lambda_a > 0.0, self.cfg.lambda_r > 0.0);
+        Ok(Estimators {
+            action_ctrl: if mi_a { make("action_ctrl", r.stoch_dim(CONTROLLABLE), full, action)? } else { None },
+            action_unctrl: if mi_a { make("action_unctrl", r.stoch_dim(UNCONTROLLABLE), full, action)? } else { None },
+            reward_rel: if mi_r { make("reward_rel", r.stoch_dim(REWARD_RELEVANT), 0, Target::Gaussian(1))? } else { None },
+            reward_irr: if mi_r { make("reward_irr", r.stoch_dim(REWARD_IRRELEVANT), r.feature_dim(REWARD_RELEVANT), Target::Gaussian(1))? } else { None },
+        })
+    }
+
+    /// Frames (B, T, H, W, C) -> time-major network input (T * B, 3, H, W) and embeddings per step.
+    fn embed(&self, obs: &Tensor) -> Result<(Tensor, Vec<Tensor>)> {
+        let (b, t) = (obs.dim(0)?, obs.dim(1)?);
+        let frames = obs.transpose(0, 1)?.contiguous()?.flatten_to(1)?;
+        let x = preprocess(&frames)?;
+        let e = self.encoder.forward(&x)?.reshape((t, b, ()))?;
+        Ok((x, (0..t).map(|i| e.get(i)).collect::<Result<_>>()?))
+    }
+
+    /// [h, z] of the given blocks over a rollout, stacked time-major: (T * B, F).
+    fn stacked(&self, states: &[State], blocks: &[usize], z_only: bool) -> Result<Option<Tensor>> {
+        let per_step: Vec<Tensor> = states
+            .iter()
+            .map(|s| if z_only { self.rssm.stoch_of(s, blocks) } else { self.rssm.feature(s, blocks) })
+            .collect::<Result<Option<Vec<_>>>>()?
+            .unwrap_or_default();
+        if per_step.is_empty() {
+            return Ok(None);
+        }
+        Tensor::cat(&per_step, 0).map(Some)
+    }
+
+    /// The model loss and the estimators' fitting loss for one batch, with every term in
+    /// `metrics`. Also returns the posterior rollout (for the agent's start states).
+    pub fn loss(&self, batch: &Batch, est: &Estimators, noise: &mut Noise) -> Result<(Tensor, Tensor, Metrics, Rollout)> {
+        let (b, t) = (batch.obs.dim(0)?, batch.obs.dim(1)?);
+        let mut m = Metrics::new();
+        let (x, embeds) = self.embed(&batch.obs)?;
+        let tm = |v: &Tensor| -> Result<Tensor> { v.transpose(0, 1)?.contiguous() };
+        let actions = tm(&batch.prev_actions)?;
+        let prev_actions: Vec<Tensor> = (0..t).map(|i| actions.get(i)).collect::<Result<_>>()?;
+        let rollout = self.rssm.observe(&embeds, &prev_actions, noise)?;
+        let all = [AR, NR, AN, NN];
+        let full = self.stacked(&rollout.states, &all, false)?.expect("ar is always on");
+        let sr = self.stacked(&rollout.states, REWARD_RELEVANT, false)?.expect("ar is always on");
+
+        let recon = reconstruction_loss(&self.decoder.forward(&full)?, &x)?;
+        let rewards = tm(&batch.rewards)?.flatten_all()?;
+        let not_first = (tm(&batch.first)?.flatten_all()?.neg()? + 1.0)?;
+        let reward_nll = ((self.reward.forward(&sr)?.squeeze(1)? - &rewards)?.sqr()? * 0.5)?;
+        let reward = ((reward_nll * &not_first)?.sum_all()? / not_first.sum_all()?.maximum(1.0)?)?;
+        let mut total = (&recon + &reward)?;
+        m.insert("recon".into(), recon.to_scalar()?);
+        m.insert("reward".into(), reward.to_scalar()?);
+        if let Some(cont_head) = &self.cont {
+            let target = tm(&batch.cont)?.flatten_all()?;
+            let logits = cont_head.forward(&sr)?.squeeze(1)?;
+            // Binary cross-entropy with logits: softplus(l) - y l.
+            let bce = (crate::nn::softplus(&logits)? - (&target * &logits)?)?.mean_all()?;
+            total = (total + &bce)?;
+            m.insert("cont".into(), bce.to_scalar()?);
+        }
+        for (j, &blk) in self.rssm.active.iter().enumerate() {
+            let w = self.cfg.kl.get(blk);
+            let kl = Tensor::stack(&rollout.posteriors.iter().zip(&rollout.priors).map(|(q, p)| q[j].kl(&p[j])).collect::<Result<Vec<_>>>()?, 0)?;
+            let clamped = kl.maximum(w.free_nats)?.mean_all()?;
+            m.insert(format!("kl_{}", BLOCKS[blk]), kl.mean_all()?.to_scalar()?);
+            total = (total + (clamped * w.beta)?)?;
+        }
+
+        // Mutual-information terms over steps 1..T: s_t-1 is a real posterior there.
+        let mut est_loss = Tensor::zeros((), candle_core::DType::F32, x.device())?;
+        if t > 1 {
+            let later = &rollout.states[1..];
+            let prev_full = self.stacked(&rollout.states[..t - 1], &all, false)?.expect("ar is on").detach();
+            let a_prev = Tensor::cat(&prev_actions[1..], 0)?;
+            let r_t = rewards.narrow(0, b, (t - 1) * b)?.unsqueeze(1)?;
+            let sr_t = sr.narrow(0, b, (t - 1) * b)?.detach();
+            let perm = permutation((t - 1) * b, &mut noise.rng, x.device())?;
+            let terms: [(&Option<Conditional>, &[usize], Option<&Tensor>, &Tensor, bool, f64, &str); 4] = [
+                (&est.action_ctrl, CONTROLLABLE, Some(&prev_full), &a_prev, true, self.cfg.lambda_a, "mi_action_ctrl"),
+                (&est.action_unctrl, UNCONTROLLABLE, Some(&prev_full), &a_prev, false, self.cfg.lambda_a, "mi_action_unctrl"),
+                (&est.reward_rel, REWARD_RELEVANT, None, &r_t, true, self.cfg.lambda_r, "mi_reward_rel"),
+                (&est.reward_irr, REWARD_IRRELEVANT, Some(&sr_t), &r_t, false, self.cfg.lambda_r, "mi_reward_irr"),
+            ];
+            for (q, blocks, cond, y, maximise, lambda, name) in terms {
+                let (Some(q), Some(z)) = (q, self.stacked(later, blocks, true)?) else { continue };
+                let input = match cond {
+                    Some(c) => Tensor::cat(&[&z, c], D::Minus1)?,
+                    None => z,
+                };
+                est_loss = (est_loss + fit_loss(q, &input, y)?)?;
+                let value = if maximise { barber_agakov(q, &input, y)? } else { club(q, &input, y, &perm)? };
+                m.insert(name.into(), value.to_scalar()?);
+                let signed = if maximise { value.neg()? } else { value };
+                total = (total + (signed * lambda)?)?;
+            }
+            m.insert("estimator_fit".into(), est_loss.to_scalar()?);
+        }
+
+        m.insert("total".into(), total.to_scalar()?);
+        // Per-block visualisation decoders, on detached latents of the first frames. They
+        // join the backward pass but, their inputs detached, change nothing else.
+        if !self.vis.is_empty() {
+            let n = self.cfg.vis_frames.min(t * b);
+            let mut vis_total = 0f32;
+            for (dec, &blk) in self.vis.iter().zip(&self.rssm.active) {
+                let f = self.stacked(&rollout.states, &[blk], false)?.expect("active block").narrow(0, 0, n)?.detach();
+                let l = reconstruction_loss(&dec.forward(&f)?, &x.narrow(0, 0, n)?)?;
+                vis_total += l.to_scalar::<f32>()?;
+                total = (total + l)?;
+            }
+            m.insert("vis_recon".into(), vis_total);
+        }
+        Ok((total, est_loss, m, rollout))
+    }
+}
