@@ -3,6 +3,7 @@
 
 pub mod alloc;
 pub mod bench;
+pub mod config;
 pub mod encoder;
 pub mod env;
 pub mod error;

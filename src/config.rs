@@ -1,0 +1,338 @@
+//! Run configuration: TOML presets with inheritance, typed `--set` overrides, and errors
+//! that name the key (DESIGN 2, 7).
+//!
+//! A preset may name a `base` preset (a path relative to itself); its tables are merged
+//! key by key under the preset's own. `--set a.b=value` overrides one key; the value is
+//! read as TOML (`3`, `0.5`, `true`, `[1, 2]`), or else taken as a string. Every key must
+//! exist in [`Config`]: an unknown key is an error that suggests the nearest known one.
+//! The free-form table `env.options` holds the task's own options and is checked by the
+//! task itself (`envs_py`).
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+use toml::{Table, Value};
+
+use crate::env::{EnvOptions, OptionValue};
+use crate::error::{Error, Result};
+use crate::world_model::config::WorldModelConfig;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Task name, e.g. `cartpole_factors`, `dmc/cheetah_run`.
+    pub task: String,
+    /// Copies run in worker processes.
+    pub num_envs: usize,
+    /// The task's options (`envs_py.make(task, **options)`), e.g. distractor = "video".
+    pub options: BTreeMap<String, Value>,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig { task: "cartpole_factors".into(), num_envs: 1, options: BTreeMap::new() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    /// Env steps (counting action repeat) of the whole run.
+    pub env_steps: usize,
+    /// Env steps of random actions before the first update.
+    pub prefill: usize,
+    /// Env steps between two bursts of updates, and updates per burst.
+    pub update_every: usize,
+    pub updates: usize,
+    /// Sequences per batch and steps per sequence.
+    pub batch: usize,
+    pub length: usize,
+    /// Frames the replay holds at most.
+    pub replay_capacity: usize,
+    /// Env steps between checkpoints, and how many to keep.
+    pub checkpoint_every: usize,
+    pub keep_checkpoints: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            env_steps: 1_000_000,
+            prefill: 5000,
+            update_every: 1000,
+            updates: 100,
+            batch: 50,
+            length: 50,
+            replay_capacity: 1_000_000,
+            checkpoint_every: 50_000,
+            keep_checkpoints: 3,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Config {
+    /// Preset name, used in the default run directory name.
+    pub name: String,
+    pub seed: u64,
+    /// What `cip train` runs: `world_model` (random actions, world model only).
+    pub agent: String,
+    pub env: EnvConfig,
+    pub train: TrainConfig,
+    pub world_model: WorldModelConfig,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config { name: "run".into(), seed: 0, agent: "world_model".into(), env: EnvConfig::default(), train: TrainConfig::default(), world_model: WorldModelConfig::default() }
+    }
+}
+
+pub const AGENTS: &[&str] = &["world_model"];
+const TASK_FAMILIES: &[&str] = &["dmc/", "dmc_state/", "gym/", "metaworld/", "metaworld_sparse/"];
+
+/// Edit distance, for "did you mean" hints.
+fn distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != cb)).min(row[j] + 1).min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
+}
+
+fn nearest<'a>(key: &str, known: impl Iterator<Item = &'a String>) -> Option<&'a String> {
+    known.map(|k| (distance(key, k), k)).filter(|(d, k)| *d <= (k.len().max(key.len()) / 2).max(2)).min().map(|(_, k)| k)
+}
+
+/// Every key of `user` must exist in `reference` (the defaults); tables are checked
+/// recursively, except the free-form `env.options`.
+fn check_keys(user: &Table, reference: &Table, prefix: &str) -> Result<()> {
+    for (key, value) in user {
+        let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        let Some(known) = reference.get(key) else {
+            let hint = nearest(key, reference.keys()).map(|k| format!("; did you mean `{}`?", if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") })).unwrap_or_default();
+            return Err(Error::config(path, format!("unknown key{hint}")));
+        };
+        if path == "env.options" {
+            continue;
+        }
+        match (value, known) {
+            (Value::Table(u), Value::Table(r)) => check_keys(u, r, &path)?,
+            (Value::Integer(i), Value::Integer(_)) if *i < 0 => return Err(Error::config(path, format!("must be >= 0, got {i}"))),
+            (Value::Integer(_), Value::Float(_)) => {}
+            (u, r) if std::mem::discriminant(u) != std::mem::discriminant(r) => {
+                return Err(Error::config(path, format!("expected {}, got {u}", r.type_str())));
+            }
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
+fn merge(into: &mut Table, from: Table) {
+    for (k, v) in from {
+        match (into.get_mut(&k), v) {
+            (Some(Value::Table(a)), Value::Table(b)) => merge(a, b),
+            (_, v) => {
+                into.insert(k, v);
+            }
+        }
+    }
+}
+
+fn read_preset(path: &Path, depth: usize) -> Result<Table> {
+    if depth > 8 {
+        return Err(Error::config("base", format!("{}: presets inherit more than 8 levels deep (a cycle?)", path.display())));
+    }
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut table: Table = toml::from_str(&text).map_err(|e| Error::Config { key: path.display().to_string(), message: e.to_string() })?;
+    match table.remove("base") {
+        None => Ok(table),
+        Some(Value::String(base)) => {
+            let base_path = path.parent().unwrap_or(Path::new(".")).join(&base);
+            let mut merged = read_preset(&base_path, depth + 1)?;
+            merge(&mut merged, table);
+            Ok(merged)
+        }
+        Some(other) => Err(Error::config("base", format!("must be a path string, got {other}"))),
+    }
+}
+
+/// Read `value` as TOML, or else as a string.
+fn parse_value(text: &str) -> Value {
+    toml::from_str::<Table>(&format!("v = {text}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| Value::String(text.to_string()))
+}
+
+fn apply_set(table: &mut Table, assignment: &str) -> Result<()> {
+    let (key, value) = assignment.split_once('=').ok_or_else(|| Error::config(assignment, "expected --set KEY=VALUE"))?;
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    let mut node = table;
+    for part in &parts[..parts.len() - 1] {
+        let entry = node.entry(part.to_string()).or_insert_with(|| Value::Table(Table::new()));
+        node = match entry {
+            Value::Table(t) => t,
+            _ => return Err(Error::config(key.trim(), format!("`{part}` is a value, not a table"))),
+        };
+    }
+    node.insert(parts[parts.len() - 1].to_string(), parse_value(value.trim()));
+    Ok(())
+}
+
+impl Config {
+    /// The preset at `path` with its bases and the `--set` overrides, checked and validated.
+    pub fn load(path: &Path, sets: &[String]) -> Result<Config> {
+        let mut table = read_preset(path, 0)?;
+        for s in sets {
+            apply_set(&mut table, s)?;
+        }
+        Self::from_table(table)
+    }
+
+    pub fn from_table(table: Table) -> Result<Config> {
+        let reference = Table::try_from(Config::default()).map_err(|e| Error::Msg(format!("default config: {e}")))?;
+        check_keys(&table, &reference, "")?;
+        let mut full = reference;
+        merge(&mut full, table);
+        let cfg: Config = Value::Table(full).try_into().map_err(|e: toml::de::Error| Error::config("config", e.message().to_string()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The resolved config as TOML, as written to the run directory.
+    pub fn to_toml(&self) -> Result<String> {
+        toml::to_string(self).map_err(|e| Error::Msg(format!("cannot write the config: {e}")))
+    }
+
+    /// The task options as the bridge takes them.
+    pub fn env_options(&self) -> Result<EnvOptions> {
+        self.env
+            .options
+            .iter()
+            .map(|(k, v)| {
+                let value = match v {
+                    Value::Boolean(b) => OptionValue::Bool(*b),
+                    Value::Integer(i) => OptionValue::Int(*i),
+                    Value::Float(f) => OptionValue::Float(*f),
+                    Value::String(s) => OptionValue::Str(s.clone()),
+                    other => return Err(Error::config(format!("env.options.{k}"), format!("must be a bool, number or string, got {other}"))),
+                };
+                Ok((k.clone(), value))
+            })
+            .collect()
+    }
+
+    /// Range checks; each error names its key.
+    pub fn validate(&self) -> Result<()> {
+        let positive = [
+            ("env.num_envs", self.env.num_envs),
+            ("train.batch", self.train.batch),
+            ("train.update_every", self.train.update_every),
+            ("train.replay_capacity", self.train.replay_capacity),
+            ("train.checkpoint_every", self.train.checkpoint_every),
+            ("train.keep_checkpoints", self.train.keep_checkpoints),
+        ];
+        for (key, v) in positive {
+            if v == 0 {
+                return Err(Error::config(key, "must be at least 1"));
+            }
+        }
+        if self.train.length < 2 {
+            return Err(Error::config("train.length", format!("must be at least 2, got {}", self.train.length)));
+        }
+        if !AGENTS.contains(&self.agent.as_str()) {
+            return Err(Error::config("agent", format!("unknown agent {:?}; known: {}", self.agent, AGENTS.join(", "))));
+        }
+        let task = &self.env.task;
+        if task != "cartpole_factors" && !TASK_FAMILIES.iter().any(|f| task.starts_with(f) && task.len() > f.len()) {
+            return Err(Error::config("env.task", format!("unknown task {task:?}; tasks are cartpole_factors or {} (see `cip envs`)", TASK_FAMILIES.iter().map(|f| format!("{f}...")).collect::<Vec<_>>().join(", "))));
+        }
+        if let Some(Value::String(dir)) = self.env.options.get("videos") {
+            if dir != "default" && dir != "test" && !PathBuf::from(dir).is_dir() {
+                return Err(Error::config("env.options.videos", format!("video directory {dir:?} does not exist")));
+            }
+        }
+        self.world_model.validate().map_err(|(key, message)| Error::Config { key, message })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn load(text: &str, sets: &[&str]) -> Result<Config> {
+        let mut table: Table = toml::from_str(text).unwrap();
+        for s in sets {
+            apply_set(&mut table, s)?;
+        }
+        Config::from_table(table)
+    }
+
+    fn key_of(r: Result<Config>) -> String {
+        match r {
+            Err(Error::Config { key, message }) => format!("{key}: {message}"),
+            other => panic!("expected a config error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn sets_are_typed_and_nested() {
+        let cfg = load("[train]\nbatch = 4", &["train.length=8", "world_model.lambda_a=0.5", "env.options.distractor=video", "world_model.head_hidden=[16, 16]"]).unwrap();
+        assert_eq!((cfg.train.batch, cfg.train.length), (4, 8));
+        assert_eq!(cfg.world_model.lambda_a, 0.5);
+        assert_eq!(cfg.world_model.head_hidden, vec![16, 16]);
+        assert_eq!(cfg.env_options().unwrap()["distractor"], OptionValue::Str("video".into()));
+    }
+
+    #[test]
+    fn unknown_keys_suggest_the_nearest() {
+        let e = key_of(load("[train]\nbatchsize = 4", &[]));
+        assert!(e.starts_with("train.batchsize: unknown key; did you mean `train.batch`?"), "{e}");
+        let e = key_of(load("", &["world_model.blocks.ar.detter=3"]));
+        assert!(e.contains("world_model.blocks.ar.detter") && e.contains("`world_model.blocks.ar.deter`"), "{e}");
+        let e = key_of(load("sed = 3", &[]));
+        assert!(e.contains("did you mean `seed`"), "{e}");
+    }
+
+    #[test]
+    fn bad_values_name_the_key() {
+        for (sets, key) in [
+            (vec!["train.batch=0"], "train.batch"),
+            (vec!["train.length=1"], "train.length"),
+            (vec!["env.num_envs=0"], "env.num_envs"),
+            (vec!["env.task=dmc_pixels/cheetah"], "env.task"),
+            (vec!["env.options.videos=/no/such/dir"], "env.options.videos"),
+            (vec!["world_model.blocks.nr.deter=0"], "world_model.blocks.nr"),
+            (vec!["agent=alphazero"], "agent"),
+        ] {
+            let sets: Vec<&str> = sets;
+            let e = key_of(load("", &sets));
+            assert!(e.starts_with(key), "{sets:?}: {e}");
+        }
+        let e = key_of(load("", &["train.batch=-3"]));
+        assert!(e.starts_with("train.batch: must be >= 0"), "{e}");
+        let e = key_of(load("", &["world_model.lambda_r=high"]));
+        assert!(e.starts_with("world_model.lambda_r: expected float"), "{e}");
+    }
+
+    #[test]
+    fn presets_inherit_from_their_base() {
+        let dir = std::env::temp_dir().join(format!("cip-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("base.toml"), "seed = 7\n[train]\nbatch = 9\nlength = 10\n").unwrap();
+        std::fs::write(dir.join("child.toml"), "base = \"base.toml\"\n[train]\nlength = 20\n").unwrap();
+        let cfg = Config::load(&dir.join("child.toml"), &["seed=8".into()]).unwrap();
+        assert_eq!((cfg.seed, cfg.train.batch, cfg.train.length), (8, 9, 20));
+        let back = Config::from_table(toml::from_str(&cfg.to_toml().unwrap()).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+        std::fs::remove_dir_all(dir).ok();
+    }
+}
