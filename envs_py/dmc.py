@@ -80,6 +80,7 @@ class _DMCBase:
         self.env = load(domain, task, opts["seed"])
         self.action_space = _action_space(self.env)
         self.rng = np.random.default_rng(opts["seed"])
+        self.action_repeat = opts["action_repeat"]
         self.steps_per_episode = int(round(self.env._step_limit)) // opts["action_repeat"]
 
     def _seed(self, seed: Optional[int]) -> None:

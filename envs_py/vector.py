@@ -50,7 +50,8 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
         space = env.observation_space
         conn.send(("ready", {"obs_shape": tuple(space.shape), "obs_dtype": np.dtype(space.dtype).str,
                              "action": _space_spec(env.action_space),
-                             "steps_per_episode": getattr(env, "steps_per_episode", None)}))
+                             "steps_per_episode": getattr(env, "steps_per_episode", None),
+                             "action_repeat": getattr(env, "action_repeat", 1)}))
         _, path, shape, dtype = conn.recv()
         slots = np.memmap(path, dtype=np.dtype(dtype), mode="r+", shape=tuple(shape))
         conn.send(("ok", None))
@@ -114,6 +115,7 @@ class VectorEnv:
         self.obs_dtype = np.dtype(spec["obs_dtype"])
         self.action = spec["action"]
         self.steps_per_episode = spec["steps_per_episode"]
+        self.action_repeat = spec["action_repeat"]
         shape = (n,) + tuple(spec["obs_shape"])
         path = os.path.join("/dev/shm" if os.path.isdir("/dev/shm") else tempfile.gettempdir(), f"envs_py-{uuid.uuid4().hex}")
         self.slots = np.memmap(path, dtype=self.obs_dtype, mode="w+", shape=shape)

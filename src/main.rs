@@ -7,7 +7,9 @@ use clap::{Parser, Subcommand};
 
 use ifactor_cip::bench::encdec::EncDecBench;
 use ifactor_cip::bench::env::EnvBench;
+use ifactor_cip::config::Config;
 use ifactor_cip::env::{preview, EnvOptions, OptionValue};
+use ifactor_cip::train::run_dir::RunDir;
 use ifactor_cip::{Error, Result};
 
 #[derive(Parser)]
@@ -19,6 +21,21 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Train: `agent = "world_model"` collects random-action data and trains the world model.
+    Train {
+        /// A TOML preset from configs/.
+        #[arg(long, value_name = "FILE.toml")]
+        config: PathBuf,
+        /// Override a config key, e.g. --set train.batch=16 (repeatable).
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// The run directory (default runs/<preset>-<task>-<timestamp>).
+        #[arg(long)]
+        logdir: Option<PathBuf>,
+        /// Overwrite an existing run directory.
+        #[arg(long)]
+        force: bool,
+    },
     /// List the tasks, or preview one as a strip of frames.
     Envs {
         /// Write a PNG strip of this task's frames (and, for dmc tasks, its background mask).
@@ -112,6 +129,14 @@ fn env_options(sets: &[String]) -> Result<EnvOptions> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
+        Command::Train { config, set, logdir, force } => {
+            let cfg = Config::load(&config, &set)?;
+            let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
+            match cfg.agent.as_str() {
+                "world_model" => ifactor_cip::train::world_model_run::train(&cfg, &mut run)?,
+                other => return Err(Error::config("agent", format!("{other} cannot be trained yet"))),
+            }
+        }
         Command::Envs { preview: Some(task), out, frames, every, seed, set } => {
             if frames == 0 {
                 return Err(Error::config("--frames", "must be at least 1"));

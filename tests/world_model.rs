@@ -44,7 +44,7 @@ fn dataset(seed: u64) -> SequenceReplay {
     };
     for _ in 0..6 {
         let (mut x, mut light) = (rng.random_range(16..48), rng.random_range(0..120u8));
-        replay.start_episode(&draw(x, light)).unwrap();
+        replay.start_episode(0, &draw(x, light)).unwrap();
         for t in 0..16 {
             let a = rng.random_range(0..2);
             x = (x + if a == 1 { 3 } else { -3 }).clamp(4, 60);
@@ -52,7 +52,7 @@ fn dataset(seed: u64) -> SequenceReplay {
             let reward = 1.0 - (x - 32).abs() as f32 / 32.0;
             let mut one_hot = [0f32; 2];
             one_hot[a] = 1.0;
-            replay.add_step(&one_hot, reward, &draw(x, light), t == 15).unwrap();
+            replay.add_step(0, &one_hot, reward, &draw(x, light), t == 15).unwrap();
         }
     }
     replay

@@ -55,6 +55,8 @@ pub struct EnvSpec {
     pub action: ActionSpace,
     /// Agent steps per episode before truncation, where the task has a limit.
     pub steps_per_episode: Option<usize>,
+    /// Env steps per agent step (DESIGN 3.5 counts env steps).
+    pub action_repeat: usize,
 }
 
 impl EnvSpec {

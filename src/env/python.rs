@@ -75,7 +75,7 @@ fn factors_of(py: Python<'_>, info: &Bound<'_, PyAny>, key: &str) -> PyResult<Op
     Ok(Some(out))
 }
 
-fn spec_from(task: &str, obs_shape: Vec<usize>, dtype: &str, action: &Bound<'_, PyAny>, steps: Option<usize>) -> PyResult<EnvSpec> {
+fn spec_from(task: &str, obs_shape: Vec<usize>, dtype: &str, action: &Bound<'_, PyAny>, steps: Option<usize>, action_repeat: usize) -> PyResult<EnvSpec> {
     let obs_dtype = match dtype {
         "|u1" | "uint8" => ObsDtype::U8,
         "<f4" | "float32" => ObsDtype::F32,
@@ -88,7 +88,7 @@ fn spec_from(task: &str, obs_shape: Vec<usize>, dtype: &str, action: &Bound<'_, 
         let flat = |k: &str| -> PyResult<Vec<f32>> { Ok(action.get_item(k)?.extract::<Vec<f64>>()?.into_iter().map(|v| v as f32).collect()) };
         ActionSpace::Box { low: flat("low")?, high: flat("high")? }
     };
-    Ok(EnvSpec { task: task.to_string(), obs_shape, obs_dtype, action, steps_per_episode: steps })
+    Ok(EnvSpec { task: task.to_string(), obs_shape, obs_dtype, action, steps_per_episode: steps, action_repeat })
 }
 
 /// A Python object holding one action: an int for discrete spaces, a float list otherwise.
@@ -132,7 +132,8 @@ impl PyEnv {
                 let dtype: String = py.import("numpy")?.getattr("dtype")?.call1((space.getattr("dtype")?,))?.getattr("str")?.extract()?;
                 let action = py.import("envs_py.vector")?.getattr("_space_spec")?.call1((env.getattr("action_space")?,))?;
                 let steps: Option<usize> = env.getattr("steps_per_episode").ok().and_then(|s| s.extract().ok());
-                Ok((env.clone().unbind(), spec_from(task, shape, &dtype, &action, steps)?))
+                let repeat: usize = env.getattr("action_repeat").ok().and_then(|s| s.extract().ok()).unwrap_or(1);
+                Ok((env.clone().unbind(), spec_from(task, shape, &dtype, &action, steps, repeat)?))
             };
             build().map(|(env, spec)| PyEnv { env, spec }).map_err(|e| env_error(task, py, e))
         })
@@ -212,7 +213,8 @@ impl PyVecEnv {
                 let shape: Vec<usize> = env.getattr("single_observation_shape")?.extract()?;
                 let dtype: String = env.getattr("obs_dtype")?.getattr("str")?.extract()?;
                 let steps: Option<usize> = env.getattr("steps_per_episode")?.extract()?;
-                let spec = spec_from(task, shape, &dtype, &env.getattr("action")?, steps)?;
+                let repeat: usize = env.getattr("action_repeat")?.extract()?;
+                let spec = spec_from(task, shape, &dtype, &env.getattr("action")?, steps, repeat)?;
                 Ok((env.unbind(), spec))
             };
             build().map(|(env, spec)| PyVecEnv { env, spec, n }).map_err(|e| env_error(task, py, e))

@@ -1,6 +1,10 @@
 //! Training utilities shared by the world model, the actor-critic and SAC.
 
+pub mod checkpoint;
+pub mod collect;
 pub mod noise;
 pub mod optim;
 pub mod params;
 pub mod replay;
+pub mod run_dir;
+pub mod world_model_run;

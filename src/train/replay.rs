@@ -1,6 +1,7 @@
 //! Sequence replay for the world model (DESIGN 3.5, 7).
 //!
-//! Episodes are stored whole, frames as uint8. Step t of an episode holds the frame o_t,
+//! Episodes are stored whole, frames as uint8, one open episode per stream (a vector env's
+//! copy). Step t of an episode holds the frame o_t,
 //! the action that led to it a_t-1 (zeros at t = 0), the reward of that transition r_t
 //! (0 at t = 0), and whether o_t is terminal. Windows of T steps are drawn inside one
 //! episode, so they never cross an episode boundary. Memory is bounded: past `capacity`
@@ -22,6 +23,7 @@ struct Episode {
     rewards: Vec<f32>,
     terminal: bool,
     open: bool,
+    stream: usize,
 }
 
 impl Episode {
@@ -71,25 +73,31 @@ impl SequenceReplay {
         self.episodes.len()
     }
 
-    /// Begin an episode with its first frame; the previous one, if still open, is closed.
-    pub fn start_episode(&mut self, first: &[u8]) -> Result<()> {
+    fn open_episode(&mut self, stream: usize) -> Option<&mut Episode> {
+        self.episodes.iter_mut().rev().find(|e| e.open && e.stream == stream)
+    }
+
+    /// Begin an episode of `stream` with its first frame; that stream's previous episode,
+    /// if still open (it was truncated), is closed.
+    pub fn start_episode(&mut self, stream: usize, first: &[u8]) -> Result<()> {
         self.check_frame(first)?;
-        if let Some(last) = self.episodes.back_mut() {
-            last.open = false;
+        if let Some(previous) = self.open_episode(stream) {
+            previous.open = false;
         }
-        self.episodes.push_back(Episode { frames: first.to_vec(), prev_actions: vec![0.0; self.action_dim], rewards: vec![0.0], terminal: false, open: true });
+        self.episodes.push_back(Episode { frames: first.to_vec(), prev_actions: vec![0.0; self.action_dim], rewards: vec![0.0], terminal: false, open: true, stream });
         self.frames += 1;
         self.evict();
         Ok(())
     }
 
-    /// Append a transition to the open episode: the action taken, its reward, the frame it led to.
-    pub fn add_step(&mut self, action: &[f32], reward: f32, next: &[u8], terminal: bool) -> Result<()> {
+    /// Append a transition to the open episode of `stream`: the action taken, its reward,
+    /// the frame it led to.
+    pub fn add_step(&mut self, stream: usize, action: &[f32], reward: f32, next: &[u8], terminal: bool) -> Result<()> {
         self.check_frame(next)?;
         if action.len() != self.action_dim {
             return Err(Error::Msg(format!("replay: action of size {}, expected {}", action.len(), self.action_dim)));
         }
-        let ep = self.episodes.back_mut().filter(|e| e.open).ok_or_else(|| Error::Msg("replay: add_step before start_episode".into()))?;
+        let ep = self.open_episode(stream).ok_or_else(|| Error::Msg(format!("replay: add_step on stream {stream} before start_episode")))?;
         ep.frames.extend_from_slice(next);
         ep.prev_actions.extend_from_slice(action);
         ep.rewards.push(reward);
@@ -109,10 +117,12 @@ impl SequenceReplay {
         Ok(())
     }
 
+    /// Drop the oldest finished episodes while over capacity (open ones are kept).
     fn evict(&mut self) {
         let fl = self.frame_len();
-        while self.frames > self.capacity && self.episodes.len() > 1 {
-            let old = self.episodes.pop_front().expect("more than one episode");
+        while self.frames > self.capacity {
+            let Some(i) = self.episodes.iter().position(|e| !e.open) else { break };
+            let old = self.episodes.remove(i).expect("index from position");
             self.frames -= old.len(fl);
         }
     }
@@ -180,6 +190,7 @@ impl SequenceReplay {
         t.insert("lengths".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.len(fl) as i64).collect::<Vec<_>>(), ne, &cpu)?);
         t.insert("terminal".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.terminal as u8).collect::<Vec<_>>(), ne, &cpu)?);
         t.insert("open".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.open as u8).collect::<Vec<_>>(), ne, &cpu)?);
+        t.insert("stream".into(), Tensor::from_vec(self.episodes.iter().map(|e| e.stream as i64).collect::<Vec<_>>(), ne, &cpu)?);
         t.insert("capacity".into(), Tensor::new(&[self.capacity as i64], &cpu)?);
         let tmp = path.with_extension("safetensors.tmp");
         candle_core::safetensors::save(&t, &tmp)?;
@@ -200,6 +211,7 @@ impl SequenceReplay {
         let lengths = get("lengths")?.to_vec1::<i64>()?;
         let terminal = get("terminal")?.to_vec1::<u8>()?;
         let open = get("open")?.to_vec1::<u8>()?;
+        let stream = get("stream")?.to_vec1::<i64>()?;
         let capacity = get("capacity")?.to_dtype(DType::I64)?.to_vec1::<i64>()?[0] as usize;
         let mut replay = SequenceReplay::new(obs_shape, action_dim, capacity);
         let fl = replay.frame_len();
@@ -212,6 +224,7 @@ impl SequenceReplay {
                 rewards: rewards[at..at + len].to_vec(),
                 terminal: terminal[i] != 0,
                 open: open[i] != 0,
+                stream: stream[i] as usize,
             });
             at += len;
         }
@@ -232,9 +245,9 @@ mod tests {
     fn filled(lengths: &[usize], capacity: usize) -> SequenceReplay {
         let mut r = SequenceReplay::new(&[2], 1, capacity);
         for (id, &len) in lengths.iter().enumerate() {
-            r.start_episode(&[id as u8, 0]).unwrap();
+            r.start_episode(id % 2, &[id as u8, 0]).unwrap();
             for t in 1..=len {
-                r.add_step(&[t as f32], t as f32 * 0.5, &[id as u8, t as u8], t == len && id % 2 == 0).unwrap();
+                r.add_step(id % 2, &[t as f32], t as f32 * 0.5, &[id as u8, t as u8], t == len && id % 2 == 0).unwrap();
             }
         }
         r
@@ -265,8 +278,24 @@ mod tests {
     #[test]
     fn memory_is_bounded_by_dropping_old_episodes() {
         let r = filled(&[10, 10, 10, 10], 25);
-        assert!(r.frames() <= 25 + 11, "{}", r.frames());
+        assert!(r.frames() <= 25, "{}", r.frames());
         assert_eq!(r.episodes(), 2);
+    }
+
+    #[test]
+    fn streams_keep_their_own_open_episodes() {
+        let mut r = SequenceReplay::new(&[1], 1, 100);
+        r.start_episode(0, &[10]).unwrap();
+        r.start_episode(1, &[20]).unwrap();
+        for t in 1..4u8 {
+            r.add_step(0, &[0.0], 0.0, &[10 + t], false).unwrap();
+            r.add_step(1, &[1.0], 1.0, &[20 + t], false).unwrap();
+        }
+        let b = r.sample(8, 4, &mut rand_chacha::ChaCha8Rng::seed_from_u64(1), &Device::Cpu).unwrap();
+        for seq in b.obs.to_dtype(DType::F32).unwrap().squeeze(2).unwrap().to_vec2::<f32>().unwrap() {
+            assert!(seq == vec![10.0, 11.0, 12.0, 13.0] || seq == vec![20.0, 21.0, 22.0, 23.0], "{seq:?}");
+        }
+        assert!(r.add_step(2, &[0.0], 0.0, &[0], false).is_err());
     }
 
     #[test]

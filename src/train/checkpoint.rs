@@ -1,0 +1,94 @@
+//! Checkpoints (DESIGN 7): named tensors in safetensors files plus a JSON state, written
+//! into a temporary directory and renamed into place, the last k kept. Loading checks every
+//! tensor's presence and shape before changing anything, so a truncated or mismatched
+//! checkpoint is refused whole.
+
+use std::collections::HashMap;
+use std::fs;
+use std::path::{Path, PathBuf};
+
+use candle_core::{Device, Tensor};
+
+use crate::error::{Error, Result};
+use crate::train::params::Params;
+
+/// Weights of `params` as named tensors (the names stay readable, e.g.
+/// `world_model.encoder.conv0.weight`, so `safetensors.torch.load_file` shows them as they are).
+pub fn weights(params: &Params) -> HashMap<String, Tensor> {
+    params.vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect()
+}
+
+/// Write `checkpoints/step_<step>/` under `run` with one safetensors file per entry of
+/// `files` and `state.json`; keep the newest `keep`.
+pub fn save(run: &Path, step: u64, files: &[(&str, HashMap<String, Tensor>)], state: &serde_json::Value, keep: usize) -> Result<PathBuf> {
+    let root = run.join("checkpoints");
+    let final_dir = root.join(format!("step_{step:010}"));
+    let tmp = root.join(format!(".tmp-step_{step:010}"));
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    }
+    fs::create_dir_all(&tmp).map_err(|e| Error::io(&tmp, e))?;
+    for (name, tensors) in files {
+        candle_core::safetensors::save(tensors, tmp.join(format!("{name}.safetensors")))?;
+    }
+    fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state).map_err(|e| Error::Msg(e.to_string()))?).map_err(|e| Error::io(&tmp, e))?;
+    if final_dir.exists() {
+        fs::remove_dir_all(&final_dir).map_err(|e| Error::io(&final_dir, e))?;
+    }
+    fs::rename(&tmp, &final_dir).map_err(|e| Error::io(&final_dir, e))?;
+    let all = list(run)?;
+    for old in all.iter().take(all.len().saturating_sub(keep)) {
+        fs::remove_dir_all(old).map_err(|e| Error::io(old, e))?;
+    }
+    Ok(final_dir)
+}
+
+/// Finished checkpoints of a run, oldest first.
+pub fn list(run: &Path) -> Result<Vec<PathBuf>> {
+    let root = run.join("checkpoints");
+    if !root.is_dir() {
+        return Ok(Vec::new());
+    }
+    let mut dirs: Vec<PathBuf> = fs::read_dir(&root)
+        .map_err(|e| Error::io(&root, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step_")))
+        .collect();
+    dirs.sort();
+    Ok(dirs)
+}
+
+pub fn latest(run: &Path) -> Result<PathBuf> {
+    list(run)?.pop().ok_or_else(|| Error::Msg(format!("{}: no checkpoint in {}/checkpoints", run.display(), run.display())))
+}
+
+/// Read the tensors of one checkpoint file.
+pub fn read(dir: &Path, name: &str) -> Result<HashMap<String, Tensor>> {
+    let path = dir.join(format!("{name}.safetensors"));
+    candle_core::safetensors::load(&path, &Device::Cpu).map_err(|e| Error::Msg(format!("{}: cannot read checkpoint ({e})", path.display())))
+}
+
+/// Set every variable of `params` from `tensors`, after checking that all are there with
+/// the right shapes (else nothing is changed).
+pub fn restore(params: &Params, tensors: &HashMap<String, Tensor>, what: &Path) -> Result<()> {
+    let vars = params.vars();
+    for (name, var) in &vars {
+        match tensors.get(name) {
+            None => return Err(Error::Msg(format!("{}: checkpoint has no {name}: it comes from another architecture", what.display()))),
+            Some(t) if t.shape() != var.shape() => {
+                return Err(Error::Msg(format!("{}: {name} has shape {:?} in the checkpoint, {:?} in this model", what.display(), t.dims(), var.dims())));
+            }
+            _ => {}
+        }
+    }
+    for (name, var) in &vars {
+        var.set(&tensors[name].to_device(var.device())?)?;
+    }
+    Ok(())
+}
+
+pub fn read_state(dir: &Path) -> Result<serde_json::Value> {
+    let path = dir.join("state.json");
+    let text = fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    serde_json::from_str(&text).map_err(|e| Error::Msg(format!("{}: {e}", path.display())))
+}

@@ -1,0 +1,110 @@
+//! The run directory (DESIGN 7): the resolved config, metrics as JSON lines and CSV, and
+//! checkpoints. An existing run is never overwritten without `--force`.
+
+use std::collections::BTreeMap;
+use std::fs::{self, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use crate::config::Config;
+use crate::error::{Error, Result};
+
+/// One row of metrics: name to value.
+pub type Row = BTreeMap<String, f64>;
+
+pub struct RunDir {
+    pub path: PathBuf,
+    rows: Vec<Row>,
+}
+
+/// UTC time as YYYYmmdd-HHMMSS.
+fn timestamp() -> String {
+    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) as i64;
+    let (days, rem) = (secs.div_euclid(86400), secs.rem_euclid(86400));
+    // Civil date from days since 1970-01-01 (Howard Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z - era * 146_097;
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!("{year:04}{month:02}{day:02}-{:02}{:02}{:02}", rem / 3600, rem % 3600 / 60, rem % 60)
+}
+
+impl RunDir {
+    /// `runs/<preset>-<task>-<timestamp>`, or `logdir`.
+    pub fn default_path(cfg: &Config) -> PathBuf {
+        PathBuf::from("runs").join(format!("{}-{}-{}", cfg.name, cfg.env.task.replace('/', "_"), timestamp()))
+    }
+
+    /// A new run: refuses a non-empty directory unless `force`, which clears it first.
+    pub fn create(cfg: &Config, logdir: Option<&Path>, force: bool) -> Result<RunDir> {
+        let path = logdir.map(Path::to_path_buf).unwrap_or_else(|| Self::default_path(cfg));
+        let occupied = path.is_dir() && fs::read_dir(&path).map_err(|e| Error::io(&path, e))?.next().is_some();
+        if occupied && !force {
+            return Err(Error::Msg(format!("run directory {} already holds a run; pass --resume to continue it or --force to overwrite it", path.display())));
+        }
+        if occupied {
+            fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
+        }
+        fs::create_dir_all(path.join("checkpoints")).map_err(|e| Error::io(&path, e))?;
+        let run = RunDir { path, rows: Vec::new() };
+        write_atomic(&run.path.join("config.toml"), cfg.to_toml()?.as_bytes())?;
+        Ok(run)
+    }
+
+    /// Append a row to metrics.jsonl and rewrite metrics.csv (columns: the union of keys).
+    pub fn log(&mut self, row: Row) -> Result<()> {
+        let line = serde_json::to_string(&row).map_err(|e| Error::Msg(e.to_string()))?;
+        let jsonl = self.path.join("metrics.jsonl");
+        let mut f = OpenOptions::new().create(true).append(true).open(&jsonl).map_err(|e| Error::io(&jsonl, e))?;
+        writeln!(f, "{line}").map_err(|e| Error::io(&jsonl, e))?;
+        self.rows.push(row);
+        let mut columns: Vec<&String> = self.rows.iter().flat_map(|r| r.keys()).collect();
+        columns.sort();
+        columns.dedup();
+        let mut csv = columns.iter().map(|c| c.as_str()).collect::<Vec<_>>().join(",") + "\n";
+        for r in &self.rows {
+            csv += &columns.iter().map(|c| r.get(*c).map(|v| v.to_string()).unwrap_or_default()).collect::<Vec<_>>().join(",");
+            csv.push('\n');
+        }
+        write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())
+    }
+}
+
+/// Write through a temporary file and a rename, so a reader sees the old or the new file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = path.with_extension("tmp");
+    fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e))?;
+    fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn timestamps_look_like_dates() {
+        let t = timestamp();
+        assert_eq!(t.len(), 15);
+        assert!(t.starts_with("20") && t.as_bytes()[8] == b'-');
+    }
+
+    #[test]
+    fn an_existing_run_is_not_overwritten_without_force() {
+        let dir = std::env::temp_dir().join(format!("cip-run-{}", std::process::id()));
+        let cfg = Config::default();
+        let mut run = RunDir::create(&cfg, Some(&dir), false).unwrap();
+        run.log([("step".to_string(), 1.0)].into()).unwrap();
+        run.log([("step".to_string(), 2.0), ("loss".to_string(), 0.5)].into()).unwrap();
+        assert_eq!(fs::read_to_string(dir.join("metrics.csv")).unwrap(), "loss,step\n,1\n0.5,2\n");
+        let err = RunDir::create(&cfg, Some(&dir), false).err().unwrap();
+        assert!(err.to_string().contains("--resume") && dir.join("metrics.jsonl").exists());
+        RunDir::create(&cfg, Some(&dir), true).unwrap();
+        assert!(!dir.join("metrics.jsonl").exists());
+        fs::remove_dir_all(dir).ok();
+    }
+}
