@@ -5,15 +5,15 @@ and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own co
 
 What the frame shows, one thing per latent block:
 
-- ``ar`` (controllable, reward-relevant): the main cartpole, in the upper part. The episode
+- ``ar`` (controllable, reward-relevant): the main cartpole, in rows 0-35. The episode
   terminates when its pole passes 12 degrees or the cart leaves [-2.4, 2.4], or is truncated
   after 500 steps.
 - ``an`` (controllable, reward-irrelevant): a light in the top-right corner whose colour is
   the last action (red for left, green for right).
 - ``nr`` (uncontrollable, reward-relevant): a gauge bar along the bottom, driven by a
   clipped Gaussian random walk g in [0, 1].
-- ``nn`` (uncontrollable, reward-irrelevant): a second, smaller cartpole driven by random
-  actions (reset whenever it falls), optionally over a video background.
+- ``nn`` (uncontrollable, reward-irrelevant): a second, smaller cartpole in rows 37-59,
+  driven by random actions (reset whenever it falls), optionally over a video background.
 
 Reward: ``1 + 0.5 * g`` on every step after which the main pole still stands, 0 on the step
 on which it falls. ``info["factors"]`` holds ``cartpole`` (x, x_dot, theta, theta_dot),
@@ -81,7 +81,7 @@ def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, sc
     for s in np.linspace(0.0, 1.0, 2 * int(pole) + 1):
         px = int(round(cx + s * pole * np.sin(theta)))
         py = int(round(rail - cart_h - s * pole * np.cos(theta)))
-        if 0 <= py < SIZE:
+        if top <= py < top + height:
             img[py, max(px - 1, 0):max(min(px + 1, SIZE), 0)] = (235, 200, 60)
 
 
@@ -106,8 +106,8 @@ class CartpoleFactors:
         img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
         if self.player is not None:
             img[:] = self.player.current() // 2
-        _draw_cartpole(img, self.main.state, 10, 34, 12.0, (80, 140, 255))
-        _draw_cartpole(img, self.other.state, 44, 14, 5.0, (200, 90, 220))
+        _draw_cartpole(img, self.main.state, 0, 36, 12.0, (80, 140, 255))
+        _draw_cartpole(img, self.other.state, 37, 23, 9.0, (200, 90, 220))
         img[1:7, SIZE - 7:SIZE - 1] = LIGHT_COLOURS[self.light]
         img[SIZE - 4:SIZE - 1, 1:SIZE - 1] = (40, 40, 40)
         img[SIZE - 4:SIZE - 1, 1:1 + int(round(self.gauge * (SIZE - 2)))] = (250, 250, 250)

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Everything ifactor-cip needs on a fresh Debian machine, idempotently:
-#   1. headless GL libraries (libegl1, libgl1-mesa-dri, libosmesa6) via apt-get, where missing
+#   1. headless GL libraries (libegl1, libgl1-mesa-dri, libosmesa6) and the plots' font
+#      (fonts-dejavu-core) via apt-get, where missing
 #   2. the Python venv .venv/ from the pinned lock envs_py/requirements.lock
 #   3. the distractor video cache videos/cache/
 #   4. the release build of `cip`
@@ -12,7 +13,7 @@ say() { printf '\033[1m[setup]\033[0m %s\n' "$*"; }
 
 # -- 1. system packages --------------------------------------------------------------------
 need=()
-for pkg in libegl1 libgl1-mesa-dri libosmesa6; do
+for pkg in libegl1 libgl1-mesa-dri libosmesa6 fonts-dejavu-core; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 PY=${PYTHON:-python3}

@@ -36,6 +36,18 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
+    /// The identifiability probe: held-out R^2 of each latent block for each factor group.
+    Probe {
+        /// A run directory written by `cip train`.
+        #[arg(long)]
+        run: PathBuf,
+        /// Fresh episodes to collect (70% fit the regressions, 30% score them).
+        #[arg(long, default_value_t = 30)]
+        episodes: usize,
+        /// Steps per episode at most.
+        #[arg(long, default_value_t = 200)]
+        max_steps: usize,
+    },
     /// List the tasks, or preview one as a strip of frames.
     Envs {
         /// Write a PNG strip of this task's frames (and, for dmc tasks, its background mask).
@@ -136,6 +148,9 @@ fn run(cli: Cli) -> Result<()> {
                 "world_model" => ifactor_cip::train::world_model_run::train(&cfg, &mut run)?,
                 other => return Err(Error::config("agent", format!("{other} cannot be trained yet"))),
             }
+        }
+        Command::Probe { run, episodes, max_steps } => {
+            ifactor_cip::train::probe_run::probe(&run, episodes, max_steps)?;
         }
         Command::Envs { preview: Some(task), out, frames, every, seed, set } => {
             if frames == 0 {

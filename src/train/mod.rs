@@ -5,6 +5,8 @@ pub mod collect;
 pub mod noise;
 pub mod optim;
 pub mod params;
+pub mod plots;
+pub mod probe_run;
 pub mod replay;
 pub mod run_dir;
 pub mod world_model_run;

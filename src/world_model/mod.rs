@@ -4,4 +4,5 @@ pub mod config;
 pub mod learner;
 pub mod mi;
 pub mod model;
+pub mod probe;
 pub mod rssm;

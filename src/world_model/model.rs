@@ -110,16 +110,33 @@ impl WorldModel {
         Tensor::cat(&per_step, 0).map(Some)
     }
 
+    /// Filter frames (B, T, H, W, C) and the actions that led to them (B, T, A): the
+    /// time-major network input (T * B, 3, H, W), the actions per step, and the rollout.
+    pub fn observe(&self, obs: &Tensor, prev_actions: &Tensor, noise: &mut Noise) -> Result<(Tensor, Vec<Tensor>, Rollout)> {
+        let (x, embeds) = self.embed(obs)?;
+        let actions = prev_actions.transpose(0, 1)?.contiguous()?;
+        let actions: Vec<Tensor> = (0..obs.dim(1)?).map(|i| actions.get(i)).collect::<Result<_>>()?;
+        let rollout = self.rssm.observe(&embeds, &actions, noise)?;
+        Ok((x, actions, rollout))
+    }
+
+    /// The decoder's mean frame for every state of a rollout, time-major (T * B, 3, H, W).
+    pub fn reconstruct(&self, rollout: &Rollout) -> Result<Tensor> {
+        self.decoder.forward(&self.stacked(&rollout.states, &[AR, NR, AN, NN], false)?.expect("ar is on"))
+    }
+
+    /// Each block's visualisation decoder on that block's states, time-major.
+    pub fn reconstruct_blocks(&self, rollout: &Rollout) -> Result<Vec<(usize, Tensor)>> {
+        self.vis.iter().zip(&self.rssm.active).map(|(dec, &b)| Ok((b, dec.forward(&self.stacked(&rollout.states, &[b], false)?.expect("active"))?))).collect()
+    }
+
     /// The model loss and the estimators' fitting loss for one batch, with every term in
     /// `metrics`. Also returns the posterior rollout (for the agent's start states).
     pub fn loss(&self, batch: &Batch, est: &Estimators, noise: &mut Noise) -> Result<(Tensor, Tensor, Metrics, Rollout)> {
         let (b, t) = (batch.obs.dim(0)?, batch.obs.dim(1)?);
         let mut m = Metrics::new();
-        let (x, embeds) = self.embed(&batch.obs)?;
         let tm = |v: &Tensor| -> Result<Tensor> { v.transpose(0, 1)?.contiguous() };
-        let actions = tm(&batch.prev_actions)?;
-        let prev_actions: Vec<Tensor> = (0..t).map(|i| actions.get(i)).collect::<Result<_>>()?;
-        let rollout = self.rssm.observe(&embeds, &prev_actions, noise)?;
+        let (x, prev_actions, rollout) = self.observe(&batch.obs, &batch.prev_actions, noise)?;
         let all = [AR, NR, AN, NN];
         let full = self.stacked(&rollout.states, &all, false)?.expect("ar is always on");
         let sr = self.stacked(&rollout.states, REWARD_RELEVANT, false)?.expect("ar is always on");

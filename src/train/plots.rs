@@ -1,0 +1,72 @@
+//! PNG figures drawn with plotters: the probe's heat map and frame grids.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use image::{imageops, Rgb, RgbImage};
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use crate::error::{Error, Result};
+
+/// The font plotters draws text with, read once from the system (fonts-dejavu-core).
+const FONT_PATHS: &[&str] = &["/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf", "/usr/share/fonts/TTF/DejaVuSans.ttf"];
+
+fn ensure_font() -> Result<()> {
+    static READY: OnceLock<std::result::Result<(), String>> = OnceLock::new();
+    READY
+        .get_or_init(|| {
+            let bytes = FONT_PATHS.iter().find_map(|p| std::fs::read(p).ok()).ok_or_else(|| {
+                format!("no font for the plots: none of {FONT_PATHS:?} exists (apt-get install fonts-dejavu-core; scripts/setup.sh does)")
+            })?;
+            plotters::style::register_font("sans-serif", FontStyle::Normal, Box::leak(bytes.into_boxed_slice())).map_err(|_| "cannot read the DejaVu font".to_string())
+        })
+        .clone()
+        .map_err(Error::Msg)
+}
+
+fn plot_error(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::Msg(format!("{}: {e}", path.display()))
+}
+
+/// A heat map of `values[row][col]` in [0, 1] (clamped), each cell labelled with its value.
+pub fn heatmap(path: &Path, title: &str, rows: &[String], cols: &[String], values: &[Vec<f64>]) -> Result<()> {
+    ensure_font()?;
+    let (cell_w, cell_h, left, top) = (110u32, 44u32, 70u32, 60u32);
+    let size = (left + cell_w * cols.len() as u32 + 20, top + cell_h * rows.len() as u32 + 20);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
+    let font = ("sans-serif", 16).into_font();
+    root.draw(&Text::new(title.to_string(), (10, 10), ("sans-serif", 20).into_font())).map_err(|e| plot_error(path, e))?;
+    for (j, c) in cols.iter().enumerate() {
+        root.draw(&Text::new(c.clone(), ((left + cell_w * j as u32 + 8) as i32, (top - 22) as i32), font.clone())).map_err(|e| plot_error(path, e))?;
+    }
+    for (i, r) in rows.iter().enumerate() {
+        let y = (top + cell_h * i as u32) as i32;
+        root.draw(&Text::new(r.clone(), (10, y + 12), font.clone())).map_err(|e| plot_error(path, e))?;
+        for (j, v) in values[i].iter().enumerate() {
+            let x = (left + cell_w * j as u32) as i32;
+            let shade = v.clamp(0.0, 1.0);
+            let colour = ViridisRGB::get_color(shade);
+            root.draw(&Rectangle::new([(x, y), (x + cell_w as i32 - 2, y + cell_h as i32 - 2)], colour.filled())).map_err(|e| plot_error(path, e))?;
+            let ink = if shade > 0.6 { BLACK } else { WHITE };
+            root.draw(&Text::new(format!("{v:.2}"), (x + 30, y + 12), font.clone().color(&ink))).map_err(|e| plot_error(path, e))?;
+        }
+    }
+    root.present().map_err(|e| plot_error(path, e))
+}
+
+/// A grid of RGB frames (rows of equal-size images), scaled 2x, with a small gap.
+pub fn frame_grid(path: &Path, rows: &[Vec<RgbImage>]) -> Result<()> {
+    let (w, h) = rows.first().and_then(|r| r.first()).map(|i| i.dimensions()).ok_or_else(|| Error::Msg("frame_grid: no frames".into()))?;
+    let (tw, th, gap) = (w * 2, h * 2, 2);
+    let cols = rows.iter().map(Vec::len).max().unwrap_or(0) as u32;
+    let mut grid = RgbImage::from_pixel((tw + gap) * cols - gap, (th + gap) * rows.len() as u32 - gap, Rgb([255, 255, 255]));
+    for (i, row) in rows.iter().enumerate() {
+        for (j, img) in row.iter().enumerate() {
+            let big = imageops::resize(img, tw, th, imageops::FilterType::Nearest);
+            imageops::replace(&mut grid, &big, (j as u32 * (tw + gap)) as i64, (i as u32 * (th + gap)) as i64);
+        }
+    }
+    grid.save(path).map_err(|e| plot_error(path, e))
+}

@@ -1,0 +1,152 @@
+//! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
+//! episodes, regress every ground-truth factor group on every block, and write the held-out
+//! R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
+//! frames beside the full reconstruction and each block's.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use image::RgbImage;
+use rand::SeedableRng;
+use serde_json::json;
+
+use crate::config::Config;
+use crate::env::python::PyEnv;
+use crate::env::{random_action, Env};
+use crate::error::{Error, Result};
+use crate::train::checkpoint;
+use crate::train::noise::Noise;
+use crate::train::plots;
+use crate::world_model::config::BLOCKS;
+use crate::world_model::learner::WorldModelLearner;
+use crate::world_model::probe::{r2_table, R2Table};
+
+/// The resolved config of a run directory.
+pub fn run_config(run: &Path) -> Result<Config> {
+    let path = run.join("config.toml");
+    let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
+    let table = toml::from_str(&text).map_err(|e| Error::Config { key: path.display().to_string(), message: e.to_string() })?;
+    Config::from_table(table)
+}
+
+/// The world model of a run, with the weights of its latest checkpoint.
+pub fn load_world_model(run: &Path, cfg: &Config, action_dim: usize, discrete: bool) -> Result<WorldModelLearner> {
+    let learner = WorldModelLearner::new(&cfg.world_model, action_dim, discrete, cfg.seed, &Device::Cpu)?;
+    let dir = checkpoint::latest(run)?;
+    checkpoint::restore(&learner.params, &checkpoint::read(&dir, "world_model")?, &dir)?;
+    Ok(learner)
+}
+
+/// One episode: frames (L, H, W, C), the actions that led to them (L, A), and the factors.
+struct Episode {
+    frames: Vec<u8>,
+    prev_actions: Vec<f32>,
+    factors: Vec<BTreeMap<String, Vec<f32>>>,
+}
+
+fn collect(env: &mut PyEnv, episodes: usize, max_steps: usize, seed: u64) -> Result<Vec<Episode>> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let a_dim = env.spec().action.dim();
+    (0..episodes)
+        .map(|k| {
+            let (obs, f) = env.reset(Some(seed + k as u64))?;
+            let mut ep = Episode { frames: obs.flatten_all()?.to_vec1::<u8>()?, prev_actions: vec![0.0; a_dim], factors: vec![f] };
+            for _ in 0..max_steps {
+                let a = random_action(&env.spec().action, &mut rng);
+                let step = env.step(&Tensor::new(a.as_slice(), &Device::Cpu)?)?;
+                ep.frames.extend(step.obs.flatten_all()?.to_vec1::<u8>()?);
+                ep.prev_actions.extend(&a);
+                let done = step.done();
+                ep.factors.push(step.factors);
+                if done {
+                    break;
+                }
+            }
+            Ok(ep)
+        })
+        .collect()
+}
+
+fn to_images(x: &Tensor) -> Result<Vec<RgbImage>> {
+    let u8s = ((x.clamp(-0.5, 0.5)? + 0.5)? * 255.0)?.round()?.to_dtype(DType::U8)?.permute((0, 2, 3, 1))?.contiguous()?;
+    let (n, h, w, _) = u8s.dims4()?;
+    (0..n).map(|i| RgbImage::from_raw(w as u32, h as u32, u8s.get(i)?.flatten_all()?.to_vec1::<u8>()?).ok_or_else(|| Error::Msg("bad frame".into()))).collect()
+}
+
+pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
+    let cfg = run_config(run)?;
+    let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
+    let spec = env.spec().clone();
+    let learner = load_world_model(run, &cfg, spec.action.dim(), spec.action.is_discrete())?;
+    let model = &learner.model;
+    println!("collecting {episodes} fresh episodes of {}", spec.task);
+    let eps = collect(&mut env, episodes, max_steps, 1_000_003)?;
+    let mut noise = Noise::new(17);
+    let (mut features, mut factors) = (BTreeMap::<String, Vec<Vec<f64>>>::new(), BTreeMap::<String, Vec<Vec<f64>>>::new());
+    let mut is_train = Vec::new();
+    let mut recon_rows: Option<Vec<Vec<RgbImage>>> = None;
+    for (k, ep) in eps.iter().enumerate() {
+        let len = ep.factors.len();
+        let obs = Tensor::from_vec(ep.frames.clone(), [1, len].iter().chain(&spec.obs_shape).copied().collect::<Vec<_>>(), &Device::Cpu)?;
+        let actions = Tensor::from_vec(ep.prev_actions.clone(), (1, len, spec.action.dim()), &Device::Cpu)?;
+        let (x, _, rollout) = model.observe(&obs, &actions, &mut noise)?;
+        for (j, &b) in model.rssm.active.iter().enumerate() {
+            let rows = features.entry(BLOCKS[b].to_string()).or_default();
+            for (state, post) in rollout.states.iter().zip(&rollout.posteriors) {
+                let h = state.h[j].flatten_all()?.to_vec1::<f32>()?;
+                let m = post[j].mean.flatten_all()?.to_vec1::<f32>()?;
+                rows.push(h.iter().chain(&m).map(|&v| v as f64).collect());
+            }
+        }
+        for f in &ep.factors {
+            for (g, v) in f {
+                factors.entry(g.clone()).or_default().push(v.iter().map(|&v| v as f64).collect());
+            }
+        }
+        is_train.extend(std::iter::repeat_n(k < episodes * 7 / 10, len));
+        if recon_rows.is_none() && len >= 8 {
+            let pick: Vec<u32> = (0..8).map(|i| (i * (len - 1) / 7) as u32).collect();
+            let idx = Tensor::new(pick.as_slice(), &Device::Cpu)?;
+            let mut rows = vec![to_images(&x.index_select(&idx, 0)?)?, to_images(&model.reconstruct(&rollout)?.index_select(&idx, 0)?)?];
+            for (_, r) in model.reconstruct_blocks(&rollout)? {
+                rows.push(to_images(&r.index_select(&idx, 0)?)?);
+            }
+            recon_rows = Some(rows);
+        }
+    }
+    if is_train.iter().all(|&t| t) || !is_train.iter().any(|&t| t) {
+        return Err(Error::Msg("probe: need at least 2 episodes (a train and a held-out part)".into()));
+    }
+    let table = r2_table(&features, &factors, &is_train, 1e-3);
+    print_table(&table);
+    let plots_dir = run.join("plots");
+    std::fs::create_dir_all(&plots_dir).map_err(|e| Error::io(&plots_dir, e))?;
+    let blocks: Vec<String> = table.keys().cloned().collect();
+    let groups: Vec<String> = table.values().next().map(|r| r.keys().cloned().collect()).unwrap_or_default();
+    let values: Vec<Vec<f64>> = blocks.iter().map(|b| groups.iter().map(|g| table[b][g]).collect()).collect();
+    plots::heatmap(&plots_dir.join("probe.png"), &format!("held-out R^2, {}", spec.task), &blocks, &groups, &values)?;
+    if let Some(rows) = recon_rows {
+        plots::frame_grid(&plots_dir.join("probe_recon.png"), &rows)?;
+    }
+    let out = json!({"task": spec.task, "episodes": episodes, "steps": is_train.len(), "r2": table});
+    std::fs::write(run.join("probe.json"), serde_json::to_string_pretty(&out).map_err(|e| Error::Msg(e.to_string()))?).map_err(|e| Error::io(run, e))?;
+    println!("wrote {}, {} and {}", run.join("probe.json").display(), plots_dir.join("probe.png").display(), plots_dir.join("probe_recon.png").display());
+    Ok(table)
+}
+
+fn print_table(table: &R2Table) {
+    let groups: Vec<&String> = table.values().next().map(|r| r.keys().collect()).unwrap_or_default();
+    print!("{:<6}", "R^2");
+    for g in &groups {
+        print!(" {g:>12}");
+    }
+    println!();
+    for (block, row) in table {
+        print!("{block:<6}");
+        for g in &groups {
+            print!(" {:>12.3}", row[*g]);
+        }
+        println!();
+    }
+}

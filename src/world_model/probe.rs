@@ -1,0 +1,140 @@
+//! The identifiability probe (DESIGN 3.6): how much of each ground-truth factor group each
+//! latent block explains, as the held-out R^2 of a ridge regression from the block's
+//! posterior features [h, E z] to the group's variables.
+
+use std::collections::BTreeMap;
+
+/// R^2 of each (block, group): `table[block][group]`.
+pub type R2Table = BTreeMap<String, BTreeMap<String, f64>>;
+
+/// Ridge regression on standardised inputs and targets, fitted on `train` rows.
+pub struct Ridge {
+    x_mean: Vec<f64>,
+    x_std: Vec<f64>,
+    y_mean: Vec<f64>,
+    /// (d_x, d_y), row-major.
+    w: Vec<f64>,
+    dx: usize,
+    dy: usize,
+}
+
+fn column_stats(rows: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
+    let d = rows[0].len();
+    let n = rows.len() as f64;
+    let mean: Vec<f64> = (0..d).map(|j| rows.iter().map(|r| r[j]).sum::<f64>() / n).collect();
+    let std = (0..d).map(|j| (rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-8)).collect();
+    (mean, std)
+}
+
+/// Solve (A) x = b for symmetric positive definite A (n x n, row-major) by Cholesky, for
+/// each column of b (n x m).
+fn cholesky_solve(a: &[f64], n: usize, b: &[f64], m: usize) -> Vec<f64> {
+    let mut l = vec![0f64; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let s: f64 = (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum();
+            l[i * n + j] = if i == j { (a[i * n + i] - s).max(1e-12).sqrt() } else { (a[i * n + j] - s) / l[j * n + j] };
+        }
+    }
+    let mut x = vec![0f64; n * m];
+    for c in 0..m {
+        let mut y = vec![0f64; n];
+        for i in 0..n {
+            y[i] = (b[i * m + c] - (0..i).map(|k| l[i * n + k] * y[k]).sum::<f64>()) / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            x[i * m + c] = (y[i] - (i + 1..n).map(|k| l[k * n + i] * x[k * m + c]).sum::<f64>()) / l[i * n + i];
+        }
+    }
+    x
+}
+
+impl Ridge {
+    pub fn fit(x: &[Vec<f64>], y: &[Vec<f64>], lambda: f64) -> Ridge {
+        let (dx, dy, n) = (x[0].len(), y[0].len(), x.len());
+        let (x_mean, x_std) = column_stats(x);
+        let (y_mean, _) = column_stats(y);
+        let xs: Vec<Vec<f64>> = x.iter().map(|r| r.iter().enumerate().map(|(j, v)| (v - x_mean[j]) / x_std[j]).collect()).collect();
+        let mut a = vec![0f64; dx * dx];
+        let mut b = vec![0f64; dx * dy];
+        for (r, t) in xs.iter().zip(y) {
+            for i in 0..dx {
+                for j in 0..dx {
+                    a[i * dx + j] += r[i] * r[j];
+                }
+                for c in 0..dy {
+                    b[i * dy + c] += r[i] * (t[c] - y_mean[c]);
+                }
+            }
+        }
+        for i in 0..dx {
+            a[i * dx + i] += lambda * n as f64;
+        }
+        Ridge { w: cholesky_solve(&a, dx, &b, dy), x_mean, x_std, y_mean, dx, dy }
+    }
+
+    pub fn predict(&self, x: &[f64]) -> Vec<f64> {
+        (0..self.dy).map(|c| self.y_mean[c] + (0..self.dx).map(|i| (x[i] - self.x_mean[i]) / self.x_std[i] * self.w[i * self.dy + c]).sum::<f64>()).collect()
+    }
+
+    /// R^2 on (x, y), averaged over the target dimensions that vary.
+    pub fn r2(&self, x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
+        let (mean, std) = column_stats(y);
+        let preds: Vec<Vec<f64>> = x.iter().map(|r| self.predict(r)).collect();
+        let scores: Vec<f64> = (0..self.dy)
+            .filter(|&c| std[c] > 1e-6)
+            .map(|c| {
+                let res: f64 = preds.iter().zip(y).map(|(p, t)| (t[c] - p[c]).powi(2)).sum();
+                let tot: f64 = y.iter().map(|t| (t[c] - mean[c]).powi(2)).sum();
+                1.0 - res / tot
+            })
+            .collect();
+        if scores.is_empty() {
+            0.0
+        } else {
+            scores.iter().sum::<f64>() / scores.len() as f64
+        }
+    }
+}
+
+/// Held-out R^2 of every (block, group). `features[block]` and `factors[group]` hold one
+/// row per time step; `is_train[i]` says which rows fit the regression.
+pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<String, Vec<Vec<f64>>>, is_train: &[bool], lambda: f64) -> R2Table {
+    let split = |rows: &Vec<Vec<f64>>| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
+        let train = rows.iter().zip(is_train).filter(|(_, &t)| t).map(|(r, _)| r.clone()).collect();
+        let test = rows.iter().zip(is_train).filter(|(_, &t)| !t).map(|(r, _)| r.clone()).collect();
+        (train, test)
+    };
+    features
+        .iter()
+        .map(|(block, x)| {
+            let (x_train, x_test) = split(x);
+            let row = factors
+                .iter()
+                .map(|(group, y)| {
+                    let (y_train, y_test) = split(y);
+                    (group.clone(), Ridge::fit(&x_train, &y_train, lambda).r2(&x_test, &y_test))
+                })
+                .collect();
+            (block.clone(), row)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    #[test]
+    fn ridge_recovers_a_linear_map_and_scores_noise_near_zero() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let x: Vec<Vec<f64>> = (0..400).map(|_| (0..3).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let linear: Vec<Vec<f64>> = x.iter().map(|r| vec![2.0 * r[0] - r[2] + 0.5, r[1]]).collect();
+        let noise: Vec<Vec<f64>> = (0..400).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
+        let train: Vec<bool> = (0..400).map(|i| i < 300).collect();
+        let t = r2_table(&[("block".to_string(), x)].into(), &[("linear".to_string(), linear), ("noise".to_string(), noise)].into(), &train, 1e-6);
+        assert!(t["block"]["linear"] > 0.999, "{t:?}");
+        assert!(t["block"]["noise"].abs() < 0.1, "{t:?}");
+    }
+}
