@@ -42,7 +42,7 @@ enum Command {
         #[arg(long)]
         run: PathBuf,
         /// Fresh episodes to collect (70% fit the regressions, 30% score them).
-        #[arg(long, default_value_t = 30)]
+        #[arg(long, default_value_t = 100)]
         episodes: usize,
         /// Steps per episode at most.
         #[arg(long, default_value_t = 200)]

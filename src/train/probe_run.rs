@@ -118,7 +118,7 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
     if is_train.iter().all(|&t| t) || !is_train.iter().any(|&t| t) {
         return Err(Error::Msg("probe: need at least 2 episodes (a train and a held-out part)".into()));
     }
-    let table = r2_table(&features, &factors, &is_train, 1e-3);
+    let table = r2_table(&features, &factors, &is_train);
     print_table(&table);
     let plots_dir = run.join("plots");
     std::fs::create_dir_all(&plots_dir).map_err(|e| Error::io(&plots_dir, e))?;

@@ -97,9 +97,24 @@ impl Ridge {
     }
 }
 
+/// Ridge penalties tried; the one with the best R^2 on the last fifth of the training rows
+/// is refitted on all of them.
+const LAMBDAS: [f64; 5] = [1e-4, 1e-3, 1e-2, 1e-1, 1.0];
+
+fn fit_selected(x: &[Vec<f64>], y: &[Vec<f64>]) -> Ridge {
+    let cut = x.len() * 4 / 5;
+    let best = LAMBDAS
+        .iter()
+        .map(|&l| (Ridge::fit(&x[..cut], &y[..cut], l).r2(&x[cut..], &y[cut..]), l))
+        .fold((f64::NEG_INFINITY, LAMBDAS[0]), |a, b| if b.0 > a.0 { b } else { a })
+        .1;
+    Ridge::fit(x, y, best)
+}
+
 /// Held-out R^2 of every (block, group). `features[block]` and `factors[group]` hold one
-/// row per time step; `is_train[i]` says which rows fit the regression.
-pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<String, Vec<Vec<f64>>>, is_train: &[bool], lambda: f64) -> R2Table {
+/// row per time step; `is_train[i]` says which rows fit the regression (its penalty chosen
+/// on a validation part of them); the others score it.
+pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<String, Vec<Vec<f64>>>, is_train: &[bool]) -> R2Table {
     let split = |rows: &Vec<Vec<f64>>| -> (Vec<Vec<f64>>, Vec<Vec<f64>>) {
         let train = rows.iter().zip(is_train).filter(|(_, &t)| t).map(|(r, _)| r.clone()).collect();
         let test = rows.iter().zip(is_train).filter(|(_, &t)| !t).map(|(r, _)| r.clone()).collect();
@@ -113,7 +128,7 @@ pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<S
                 .iter()
                 .map(|(group, y)| {
                     let (y_train, y_test) = split(y);
-                    (group.clone(), Ridge::fit(&x_train, &y_train, lambda).r2(&x_test, &y_test))
+                    (group.clone(), fit_selected(&x_train, &y_train).r2(&x_test, &y_test))
                 })
                 .collect();
             (block.clone(), row)
@@ -133,7 +148,7 @@ mod tests {
         let linear: Vec<Vec<f64>> = x.iter().map(|r| vec![2.0 * r[0] - r[2] + 0.5, r[1]]).collect();
         let noise: Vec<Vec<f64>> = (0..400).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
         let train: Vec<bool> = (0..400).map(|i| i < 300).collect();
-        let t = r2_table(&[("block".to_string(), x)].into(), &[("linear".to_string(), linear), ("noise".to_string(), noise)].into(), &train, 1e-6);
+        let t = r2_table(&[("block".to_string(), x)].into(), &[("linear".to_string(), linear), ("noise".to_string(), noise)].into(), &train);
         assert!(t["block"]["linear"] > 0.999, "{t:?}");
         assert!(t["block"]["noise"].abs() < 0.1, "{t:?}");
     }
