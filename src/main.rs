@@ -112,6 +112,19 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
     },
+    /// One full world-model update at 16x50 and 50x50 (ours, PyTorch).
+    WorldModel {
+        /// Also run the PyTorch mirror (bench/world_model.py; see scripts/setup-bench.sh).
+        #[arg(long)]
+        peer: bool,
+        #[arg(long, default_value_t = 2)]
+        steps: usize,
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
+        /// Batch sizes as BxT, e.g. 16x50.
+        #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
+        sizes: Vec<String>,
+    },
     /// The f32 GEMM peak of this machine.
     Gemm {
         #[arg(long, default_value_t = 1024)]
@@ -119,14 +132,15 @@ enum BenchCommand {
     },
 }
 
-fn parse_size(text: &str) -> Result<(String, usize)> {
+/// "BxT" as (B, T).
+fn parse_size(text: &str) -> Result<(usize, usize)> {
     let bad = || Error::config("--sizes", format!("{text:?} is not BxT, e.g. 16x50"));
     let (b, t) = text.split_once('x').ok_or_else(bad)?;
     let (b, t): (usize, usize) = (b.parse().map_err(|_| bad())?, t.parse().map_err(|_| bad())?);
     if b * t == 0 {
         return Err(bad());
     }
-    Ok((text.to_string(), b * t))
+    Ok((b, t))
 }
 
 fn env_options(sets: &[String]) -> Result<EnvOptions> {
@@ -173,8 +187,12 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench { what: BenchCommand::Conv { batch, steps } } => println!("{}", ifactor_cip::bench::conv::run(batch, steps)?),
         Command::Bench { what: BenchCommand::Encdec { peer, builtin, steps, rounds, sizes } } => {
-            let sizes = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
+            let sizes = sizes.iter().map(|s| parse_size(s).map(|(b, t)| (s.clone(), b * t))).collect::<Result<_>>()?;
             println!("{}", EncDecBench { sizes, steps, rounds, peer, builtin }.run()?);
+        }
+        Command::Bench { what: BenchCommand::WorldModel { peer, steps, rounds, sizes } } => {
+            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
+            println!("{}", ifactor_cip::bench::world_model::run(&sizes, steps, rounds, peer)?);
         }
         Command::Bench { what: BenchCommand::Gemm { n } } => println!("{}", ifactor_cip::bench::gemm::run(n)),
     }

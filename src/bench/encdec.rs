@@ -2,8 +2,6 @@
 //! backward, gradient clipping at 100, Adam), ours against candle's built-in convs and a
 //! PyTorch mirror (`bench/encdec.py`) with the same shapes and thread count, in one run.
 
-use std::path::PathBuf;
-use std::process::Command;
 use std::time::Instant;
 
 use candle_core::{Device, Module, Tensor};
@@ -12,8 +10,8 @@ use serde_json::{json, Value};
 
 use crate::encoder::conv::ConvBackend;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelConfig, PixelDecoder, PixelEncoder};
-use crate::env::venv;
-use crate::error::{Error, Result};
+use super::peer_ms;
+use crate::error::Result;
 use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
 use crate::train::params::Params;
 
@@ -77,36 +75,6 @@ pub fn ours_ms(batch: usize, steps: usize, backend: ConvBackend) -> Result<f64> 
         step()?;
     }
     Ok(start.elapsed().as_secs_f64() * 1e3 / steps as f64)
-}
-
-/// The interpreter with PyTorch: `CIP_BENCH_PYTHON`, else `.venv-bench/bin/python`.
-pub fn peer_python() -> Result<PathBuf> {
-    let python = match std::env::var_os("CIP_BENCH_PYTHON") {
-        Some(p) => PathBuf::from(p),
-        None => venv::locate().map(|e| e.repo.join(".venv-bench/bin/python")).unwrap_or_else(|_| PathBuf::from(".venv-bench/bin/python")),
-    };
-    let ok = Command::new(&python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
-    if !ok {
-        return Err(Error::Msg(format!(
-            "the PyTorch peer needs an interpreter with torch: {} has none. Run `bash scripts/setup-bench.sh` \
-             (it creates .venv-bench), or point CIP_BENCH_PYTHON at a Python with torch",
-            python.display()
-        )));
-    }
-    Ok(python)
-}
-
-/// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.
-pub fn peer_ms(script: &str, args: &[String]) -> Result<f64> {
-    let python = peer_python()?;
-    let repo = venv::locate()?.repo;
-    let out = Command::new(&python).current_dir(&repo).arg(script).args(args).output().map_err(|e| Error::io(&python, e))?;
-    if !out.status.success() {
-        return Err(Error::Msg(format!("{script} failed: {}", String::from_utf8_lossy(&out.stderr))));
-    }
-    let text = String::from_utf8_lossy(&out.stdout);
-    let v: Value = serde_json::from_str(text.trim().lines().last().unwrap_or_default()).map_err(|e| Error::Msg(format!("{script} printed {text:?}: {e}")))?;
-    v["ms_per_step"].as_f64().ok_or_else(|| Error::Msg(format!("{script} printed no ms_per_step")))
 }
 
 pub struct EncDecBench {

@@ -1,0 +1,68 @@
+//! `cip bench world-model`: one full world-model update (every loss, backward, clipping,
+//! Adam for the model and the estimators) with the default config, ours against the
+//! PyTorch mirror `bench/world_model.py`, same shapes and threads, in one run.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use serde_json::{json, Value};
+
+use super::peer_ms;
+use crate::error::Result;
+use crate::train::noise::Noise;
+use crate::train::replay::Batch;
+use crate::world_model::config::WorldModelConfig;
+use crate::world_model::learner::WorldModelLearner;
+
+const ACTION_DIM: usize = 6;
+
+fn synthetic(batch: usize, length: usize) -> Result<Batch> {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let d = Device::Cpu;
+    let frames: Vec<u8> = (0..batch * length * 64 * 64 * 3).map(|_| rng.random()).collect();
+    let actions: Vec<f32> = (0..batch * length * ACTION_DIM).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let rewards: Vec<f32> = (0..batch * length).map(|_| rng.random()).collect();
+    Ok(Batch {
+        obs: Tensor::from_vec(frames, (batch, length, 64, 64, 3), &d)?,
+        prev_actions: Tensor::from_vec(actions, (batch, length, ACTION_DIM), &d)?,
+        rewards: Tensor::from_vec(rewards, (batch, length), &d)?,
+        cont: Tensor::ones((batch, length), candle_core::DType::F32, &d)?,
+        first: Tensor::zeros((batch, length), candle_core::DType::F32, &d)?,
+    })
+}
+
+pub fn ours_ms(batch: usize, length: usize, steps: usize) -> Result<f64> {
+    let cfg = WorldModelConfig::default();
+    let mut learner = WorldModelLearner::new(&cfg, ACTION_DIM, false, 0, &Device::Cpu)?;
+    let data = synthetic(batch, length)?;
+    let mut noise = Noise::new(0);
+    learner.step(&data, &mut noise)?;
+    let start = Instant::now();
+    for _ in 0..steps {
+        learner.step(&data, &mut noise)?;
+    }
+    Ok(start.elapsed().as_secs_f64() * 1e3 / steps as f64)
+}
+
+pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool) -> Result<Value> {
+    let threads = rayon::current_num_threads();
+    let mut rows = Vec::new();
+    println!("{:<8} {:>12} {:>12} {:>8}", "batch", "ours ms", "torch ms", "ratio");
+    for &(b, t) in sizes {
+        let args = ["--batch", &b.to_string(), "--length", &t.to_string(), "--steps", &steps.to_string(), "--threads", &threads.to_string()].map(String::from);
+        let (mut ours, mut torch) = (f64::MAX, None::<f64>);
+        for _ in 0..rounds.max(1) {
+            ours = ours.min(ours_ms(b, t, steps)?);
+            if peer {
+                let ms = peer_ms("bench/world_model.py", &args)?;
+                torch = Some(torch.map_or(ms, |best| best.min(ms)));
+            }
+        }
+        let ratio = torch.map(|t| ours / t);
+        let fmt = |v: Option<f64>, p: usize| v.map(|v| format!("{v:.p$}")).unwrap_or_else(|| "-".into());
+        println!("{:<8} {ours:>12.1} {:>12} {:>8}", format!("{b}x{t}"), fmt(torch, 1), fmt(ratio, 3));
+        rows.push(json!({"size": format!("{b}x{t}"), "ours_ms": ours, "torch_ms": torch, "ratio": ratio}));
+    }
+    Ok(json!({"bench": "world-model", "threads": threads, "steps": steps, "rounds": rounds, "sizes": rows}))
+}
