@@ -9,4 +9,5 @@ pub mod plots;
 pub mod probe_run;
 pub mod replay;
 pub mod run_dir;
+pub mod tensorboard;
 pub mod world_model_run;

@@ -1,5 +1,5 @@
-//! The run directory (DESIGN 7): the resolved config, metrics as JSON lines and CSV, and
-//! checkpoints. An existing run is never overwritten without `--force`.
+//! The run directory (DESIGN 7): the resolved config, metrics as JSON lines, CSV and
+//! TensorBoard events, and checkpoints. An existing run is never overwritten without `--force`.
 
 use std::collections::BTreeMap;
 use std::fs::{self, OpenOptions};
@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 
 use crate::config::Config;
 use crate::error::{Error, Result};
+use crate::train::tensorboard::{EventWriter, Summary};
 
 /// One row of metrics: name to value.
 pub type Row = BTreeMap<String, f64>;
@@ -15,6 +16,7 @@ pub type Row = BTreeMap<String, f64>;
 pub struct RunDir {
     pub path: PathBuf,
     rows: Vec<Row>,
+    events: EventWriter,
 }
 
 /// UTC time as YYYYmmdd-HHMMSS.
@@ -51,13 +53,18 @@ impl RunDir {
             fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
         }
         fs::create_dir_all(path.join("checkpoints")).map_err(|e| Error::io(&path, e))?;
-        let run = RunDir { path, rows: Vec::new() };
+        let events = EventWriter::create(&path)?;
+        let run = RunDir { path, rows: Vec::new(), events };
         write_atomic(&run.path.join("config.toml"), cfg.to_toml()?.as_bytes())?;
         Ok(run)
     }
 
-    /// Append a row to metrics.jsonl and rewrite metrics.csv (columns: the union of keys).
+    /// Append a row to metrics.jsonl, rewrite metrics.csv (columns: the union of keys), and
+    /// write every value to TensorBoard at step `env_steps` (or the row's index).
     pub fn log(&mut self, row: Row) -> Result<()> {
+        let step = row.get("env_steps").map(|&s| s as i64).unwrap_or(self.rows.len() as i64);
+        let scalars: Vec<(&str, Summary)> = row.iter().map(|(k, &v)| (k.as_str(), Summary::Scalar(v as f32))).collect();
+        self.events.write(step, &scalars)?;
         let line = serde_json::to_string(&row).map_err(|e| Error::Msg(e.to_string()))?;
         let jsonl = self.path.join("metrics.jsonl");
         let mut f = OpenOptions::new().create(true).append(true).open(&jsonl).map_err(|e| Error::io(&jsonl, e))?;
