@@ -128,3 +128,29 @@ fn continuous_actions_train_too() {
     let m = learner.step(&b, &mut Noise::new(0)).unwrap().0;
     assert!(m["total"].is_finite() && !m.contains_key("cont"));
 }
+
+#[test]
+fn a_non_finite_loss_skips_the_update_and_repeated_ones_stop_the_run() {
+    let cfg = small_config();
+    let mut learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+    let replay = dataset(4);
+    let mut bad = batch(&replay, 0);
+    bad.rewards = (bad.rewards * f64::NAN).unwrap();
+    let before: Vec<Vec<f32>> = learner.params.vars().iter().map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect();
+    let mut noise = Noise::new(0);
+    for _ in 0..4 {
+        let m = learner.step(&bad, &mut noise).unwrap().0;
+        assert_eq!(m["skipped"], 1.0);
+    }
+    let after: Vec<Vec<f32>> = learner.params.vars().iter().map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect();
+    assert_eq!(before, after, "a skipped update changes no weight");
+    let err = learner.step(&bad, &mut noise).err().expect("the fifth non-finite update stops the run").to_string();
+    assert!(err.contains("non-finite") && err.contains("reward"), "{err}");
+    // A good batch in between resets the count.
+    let mut fresh = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+    for _ in 0..4 {
+        fresh.step(&bad, &mut noise).unwrap();
+    }
+    assert_eq!(fresh.step(&batch(&replay, 1), &mut noise).unwrap().0["skipped"], 0.0);
+    assert_eq!(fresh.non_finite, 0);
+}

@@ -12,7 +12,12 @@ use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
 use crate::train::params::Params;
 use crate::train::replay::Batch;
 
+/// Updates in a row with a non-finite loss or gradient before the run stops.
+pub const MAX_NON_FINITE: usize = 5;
+
 pub struct WorldModelLearner {
+    /// Non-finite updates skipped in a row.
+    pub non_finite: usize,
     pub model: WorldModel,
     pub estimators: Estimators,
     pub params: Params,
@@ -31,16 +36,33 @@ impl WorldModelLearner {
         let adam = |lr| AdamConfig { lr, eps: cfg.adam_eps, ..Default::default() };
         let opt = Adam::new(params.vars(), adam(cfg.lr))?;
         let estimator_opt = Adam::new(estimator_params.vars(), adam(cfg.estimator_lr))?;
-        Ok(WorldModelLearner { model, estimators, params, estimator_params, opt, estimator_opt })
+        Ok(WorldModelLearner { non_finite: 0, model, estimators, params, estimator_params, opt, estimator_opt })
     }
 
     /// One update on `batch`; returns every loss term, the gradient norm, and the rollout.
+    /// A non-finite loss or gradient skips the update (`skipped` = 1 in the metrics); after
+    /// [`MAX_NON_FINITE`] in a row the run stops with an error naming the terms.
     pub fn step(&mut self, batch: &Batch, noise: &mut Noise) -> Result<(Metrics, Rollout)> {
         let (total, estimator_loss, mut metrics, rollout) = self.model.loss(batch, &self.estimators, noise)?;
         let mut grads = total.backward()?;
         let vars: Vec<_> = self.opt.vars().cloned().collect();
         let norm = clip_grad_norm(&mut grads, &vars, self.model.cfg.grad_clip)?;
         metrics.insert("grad_norm".into(), norm as f32);
+        let est_value = estimator_loss.to_scalar::<f32>()?;
+        if !metrics["total"].is_finite() || !norm.is_finite() || !est_value.is_finite() {
+            self.non_finite += 1;
+            if self.non_finite >= MAX_NON_FINITE {
+                let bad: Vec<String> = metrics.iter().filter(|(_, v)| !v.is_finite()).map(|(k, v)| format!("{k} = {v}")).collect();
+                return Err(crate::Error::Msg(format!(
+                    "world model: {MAX_NON_FINITE} updates in a row had a non-finite loss or gradient ({}); stopping without writing a checkpoint. Try a lower world_model.lr or world_model.grad_clip",
+                    bad.join(", ")
+                )));
+            }
+            metrics.insert("skipped".into(), 1.0);
+            return Ok((metrics, rollout));
+        }
+        self.non_finite = 0;
+        metrics.insert("skipped".into(), 0.0);
         self.opt.step(&grads)?;
         if self.estimator_opt.vars().next().is_some() {
             self.estimator_opt.step(&estimator_loss.backward()?)?;
