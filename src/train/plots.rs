@@ -70,3 +70,35 @@ pub fn frame_grid(path: &Path, rows: &[Vec<RgbImage>]) -> Result<()> {
     }
     grid.save(path).map_err(|e| plot_error(path, e))
 }
+
+/// Small line charts, one per series, on a grid: `series` holds (name, points (x, y)).
+pub fn curves(path: &Path, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+    ensure_font()?;
+    let series: Vec<&(String, Vec<(f64, f64)>)> = series.iter().filter(|(_, p)| !p.is_empty()).collect();
+    if series.is_empty() {
+        return Ok(());
+    }
+    let cols = 4usize.min(series.len());
+    let rows = series.len().div_ceil(cols);
+    let root = BitMapBackend::new(path, (320 * cols as u32, 220 * rows as u32)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
+    for (area, (name, points)) in root.split_evenly((rows, cols)).iter().zip(&series) {
+        let finite: Vec<(f64, f64)> = points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+        if finite.is_empty() {
+            continue;
+        }
+        let (x0, x1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
+        let (y0, y1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
+        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        let mut chart = ChartBuilder::on(area)
+            .caption(name.as_str(), ("sans-serif", 16))
+            .margin(8)
+            .x_label_area_size(28)
+            .y_label_area_size(52)
+            .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+            .map_err(|e| plot_error(path, e))?;
+        chart.configure_mesh().x_desc(x_label).x_labels(4).y_labels(5).label_style(("sans-serif", 11)).draw().map_err(|e| plot_error(path, e))?;
+        chart.draw_series(LineSeries::new(finite, &BLUE)).map_err(|e| plot_error(path, e))?;
+    }
+    root.present().map_err(|e| plot_error(path, e))
+}

@@ -78,7 +78,23 @@ impl RunDir {
             csv += &columns.iter().map(|c| r.get(*c).map(|v| v.to_string()).unwrap_or_default()).collect::<Vec<_>>().join(",");
             csv.push('\n');
         }
-        write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())
+        write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())?;
+        self.plot()
+    }
+
+    /// `plots/learning_curves.png`: every logged quantity against env steps.
+    fn plot(&self) -> Result<()> {
+        let dir = self.path.join("plots");
+        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        let skip = ["env_steps", "updates", "wall_s", "skipped"];
+        let mut names: Vec<&String> = self.rows.iter().flat_map(|r| r.keys()).filter(|k| !skip.contains(&k.as_str())).collect();
+        names.sort();
+        names.dedup();
+        let series: Vec<(String, Vec<(f64, f64)>)> = names
+            .iter()
+            .map(|n| ((*n).clone(), self.rows.iter().filter_map(|r| Some((*r.get("env_steps")?, *r.get(*n)?))).collect()))
+            .collect();
+        crate::train::plots::curves(&dir.join("learning_curves.png"), "env steps", &series)
     }
 }
 
