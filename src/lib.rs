@@ -3,10 +3,12 @@
 
 pub mod alloc;
 pub mod bench;
+pub mod cip;
 pub mod config;
 pub mod encoder;
 pub mod env;
 pub mod error;
+pub mod linalg;
 pub mod nn;
 pub mod world_model;
 pub mod train;

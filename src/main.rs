@@ -48,6 +48,15 @@ enum Command {
         #[arg(long, default_value_t = 200)]
         max_steps: usize,
     },
+    /// DirectLiNGAM on a CSV (header row, one column per variable): the causal order and B,
+    /// where B[i][j] is the effect of j on i.
+    Causal {
+        #[arg(long, value_name = "FILE.csv")]
+        csv: PathBuf,
+        /// Also write the result as JSON.
+        #[arg(long, value_name = "FILE.json")]
+        out: Option<PathBuf>,
+    },
     /// List the tasks, or preview one as a strip of frames.
     Envs {
         /// Write a PNG strip of this task's frames (and, for dmc tasks, its background mask).
@@ -165,6 +174,28 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Probe { run, episodes, max_steps } => {
             ifactor_cip::train::probe_run::probe(&run, episodes, max_steps)?;
+        }
+        Command::Causal { csv, out } => {
+            let (names, cols) = ifactor_cip::cip::lingam::read_csv(&csv)?;
+            let fit = ifactor_cip::cip::lingam::fit(&cols);
+            println!("causal order: {}", fit.causal_order.iter().map(|&i| names[i].as_str()).collect::<Vec<_>>().join(" -> "));
+            println!("B[i][j] (effect of column j on row i):");
+            print!("{:>10}", "");
+            for n in &names {
+                print!(" {n:>10}");
+            }
+            println!();
+            for (n, row) in names.iter().zip(&fit.adjacency) {
+                print!("{n:>10}");
+                for v in row {
+                    print!(" {v:>10.4}");
+                }
+                println!();
+            }
+            if let Some(path) = out {
+                let json = serde_json::json!({"variables": names, "causal_order": fit.causal_order, "adjacency_matrix": fit.adjacency});
+                std::fs::write(&path, serde_json::to_string_pretty(&json).expect("plain json")).map_err(|e| Error::io(&path, e))?;
+            }
         }
         Command::Envs { preview: Some(task), out, frames, every, seed, set } => {
             if frames == 0 {

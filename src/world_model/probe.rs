@@ -4,6 +4,8 @@
 
 use std::collections::BTreeMap;
 
+use crate::linalg::cholesky_solve;
+
 /// R^2 of each (block, group): `table[block][group]`.
 pub type R2Table = BTreeMap<String, BTreeMap<String, f64>>;
 
@@ -24,29 +26,6 @@ fn column_stats(rows: &[Vec<f64>]) -> (Vec<f64>, Vec<f64>) {
     let mean: Vec<f64> = (0..d).map(|j| rows.iter().map(|r| r[j]).sum::<f64>() / n).collect();
     let std = (0..d).map(|j| (rows.iter().map(|r| (r[j] - mean[j]).powi(2)).sum::<f64>() / n).sqrt().max(1e-8)).collect();
     (mean, std)
-}
-
-/// Solve (A) x = b for symmetric positive definite A (n x n, row-major) by Cholesky, for
-/// each column of b (n x m).
-fn cholesky_solve(a: &[f64], n: usize, b: &[f64], m: usize) -> Vec<f64> {
-    let mut l = vec![0f64; n * n];
-    for i in 0..n {
-        for j in 0..=i {
-            let s: f64 = (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum();
-            l[i * n + j] = if i == j { (a[i * n + i] - s).max(1e-12).sqrt() } else { (a[i * n + j] - s) / l[j * n + j] };
-        }
-    }
-    let mut x = vec![0f64; n * m];
-    for c in 0..m {
-        let mut y = vec![0f64; n];
-        for i in 0..n {
-            y[i] = (b[i * m + c] - (0..i).map(|k| l[i * n + k] * y[k]).sum::<f64>()) / l[i * n + i];
-        }
-        for i in (0..n).rev() {
-            x[i * m + c] = (y[i] - (i + 1..n).map(|k| l[k * n + i] * x[k * m + c]).sum::<f64>()) / l[i * n + i];
-        }
-    }
-    x
 }
 
 impl Ridge {

@@ -1,0 +1,64 @@
+//! Small dense linear algebra in f64 for the regressions of the probe and DirectLiNGAM.
+
+/// Solve A x = b for symmetric positive definite A (n x n, row-major) by Cholesky, for each
+/// of the m columns of b (n x m, row-major). A tiny diagonal floor keeps it defined when A
+/// is singular.
+pub fn cholesky_solve(a: &[f64], n: usize, b: &[f64], m: usize) -> Vec<f64> {
+    let mut l = vec![0f64; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let s: f64 = (0..j).map(|k| l[i * n + k] * l[j * n + k]).sum();
+            l[i * n + j] = if i == j { (a[i * n + i] - s).max(1e-12).sqrt() } else { (a[i * n + j] - s) / l[j * n + j] };
+        }
+    }
+    let mut x = vec![0f64; n * m];
+    for c in 0..m {
+        let mut y = vec![0f64; n];
+        for i in 0..n {
+            y[i] = (b[i * m + c] - (0..i).map(|k| l[i * n + k] * y[k]).sum::<f64>()) / l[i * n + i];
+        }
+        for i in (0..n).rev() {
+            x[i * m + c] = (y[i] - (i + 1..n).map(|k| l[k * n + i] * x[k * m + c]).sum::<f64>()) / l[i * n + i];
+        }
+    }
+    x
+}
+
+pub fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+pub fn mean(a: &[f64]) -> f64 {
+    a.iter().sum::<f64>() / a.len() as f64
+}
+
+/// Population standard deviation (ddof = 0, as numpy's default).
+pub fn std(a: &[f64]) -> f64 {
+    let m = mean(a);
+    (a.iter().map(|v| (v - m).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
+}
+
+/// Ordinary least squares of y on the columns `x` (each of length n), with an intercept if
+/// asked: the coefficients of the columns.
+pub fn ols(x: &[&[f64]], y: &[f64], intercept: bool) -> Vec<f64> {
+    let k = x.len();
+    if k == 0 {
+        return Vec::new();
+    }
+    let centre = |v: &[f64]| -> Vec<f64> {
+        let m = if intercept { mean(v) } else { 0.0 };
+        v.iter().map(|a| a - m).collect()
+    };
+    let xc: Vec<Vec<f64>> = x.iter().map(|c| centre(c)).collect();
+    let yc = centre(y);
+    let mut g = vec![0f64; k * k];
+    for i in 0..k {
+        for j in 0..=i {
+            let v = dot(&xc[i], &xc[j]);
+            g[i * k + j] = v;
+            g[j * k + i] = v;
+        }
+    }
+    let b: Vec<f64> = xc.iter().map(|c| dot(c, &yc)).collect();
+    cholesky_solve(&g, k, &b, 1)
+}
