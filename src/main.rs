@@ -134,6 +134,16 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
     },
+    /// DirectLiNGAM: ours against the lingam package on the same data.
+    Lingam {
+        /// Also run lingam.DirectLiNGAM (in the venv).
+        #[arg(long)]
+        peer: bool,
+        #[arg(long, default_value_t = 10000)]
+        n: usize,
+        #[arg(long, value_delimiter = ',', default_value = "24,40")]
+        p: Vec<usize>,
+    },
     /// The f32 GEMM peak of this machine.
     Gemm {
         #[arg(long, default_value_t = 1024)]
@@ -225,6 +235,7 @@ fn run(cli: Cli) -> Result<()> {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
             println!("{}", ifactor_cip::bench::world_model::run(&sizes, steps, rounds, peer)?);
         }
+        Command::Bench { what: BenchCommand::Lingam { peer, n, p } } => println!("{}", ifactor_cip::bench::lingam::run(n, &p, peer)?),
         Command::Bench { what: BenchCommand::Gemm { n } } => println!("{}", ifactor_cip::bench::gemm::run(n)),
     }
     Ok(())

@@ -5,6 +5,7 @@ pub mod conv;
 pub mod encdec;
 pub mod env;
 pub mod gemm;
+pub mod lingam;
 pub mod world_model;
 
 use std::path::PathBuf;

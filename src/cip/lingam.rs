@@ -32,18 +32,26 @@ fn residual(xi: &[f64], xj: &[f64]) -> Vec<f64> {
     xi.iter().zip(xj).map(|(a, b)| a - k * b).collect()
 }
 
-/// Maximum-entropy approximation of the differential entropy of a standardised variable.
+const K1: f64 = 79.047;
+const K2: f64 = 7.4129;
+const GAMMA: f64 = 0.37457;
+
+/// log cosh(v) = |v| + log(1 + exp(-2|v|)) - log 2, with one exponential.
+fn log_cosh(v: f64) -> f64 {
+    let a = v.abs();
+    a + (-2.0 * a).exp().ln_1p() - std::f64::consts::LN_2
+}
+
+/// Maximum-entropy approximation of the differential entropy of a standardised variable,
+/// from the means of log cosh(u) and u exp(-u^2 / 2).
+fn entropy_from(mean_log_cosh: f64, mean_u_gauss: f64) -> f64 {
+    (1.0 + (2.0 * std::f64::consts::PI).ln()) / 2.0 - K1 * (mean_log_cosh - GAMMA).powi(2) - K2 * mean_u_gauss.powi(2)
+}
+
 fn entropy(u: &[f64]) -> f64 {
-    const K1: f64 = 79.047;
-    const K2: f64 = 7.4129;
-    const GAMMA: f64 = 0.37457;
     let n = u.len() as f64;
-    let (mut lc, mut ue) = (0f64, 0f64);
-    for &v in u {
-        lc += v.cosh().ln();
-        ue += v * (-(v * v) / 2.0).exp();
-    }
-    (1.0 + (2.0 * std::f64::consts::PI).ln()) / 2.0 - K1 * (lc / n - GAMMA).powi(2) - K2 * (ue / n).powi(2)
+    let (lc, ug) = u.iter().fold((0f64, 0f64), |(lc, ug), &v| (lc + log_cosh(v), ug + v * (-(v * v) / 2.0).exp()));
+    entropy_from(lc / n, ug / n)
 }
 
 fn standardise(x: &[f64]) -> Vec<f64> {
@@ -51,9 +59,34 @@ fn standardise(x: &[f64]) -> Vec<f64> {
     x.iter().map(|v| (v - m) / s).collect()
 }
 
-fn scaled_entropy(r: &[f64]) -> f64 {
-    let s = std(r);
-    entropy(&r.iter().map(|v| v / s).collect::<Vec<_>>())
+/// D(a, b) = H(b) + H(r_a|b / std) - H(a) - H(r_b|a / std) for standardised columns a, b,
+/// in one pass over the samples: the residuals' coefficients, means and variances follow
+/// from the column moments, so no residual is stored.
+fn pair_diff(a: &[f64], b: &[f64], h_a: f64, h_b: f64) -> f64 {
+    let n = a.len() as f64;
+    let (ma, mb) = (mean(a), mean(b));
+    let (mut sab, mut saa, mut sbb) = (0f64, 0f64, 0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        let (dx, dy) = (x - ma, y - mb);
+        sab += dx * dy;
+        saa += dx * dx;
+        sbb += dy * dy;
+    }
+    // lingam's residual coefficient: cov with ddof 1 over var with ddof 0.
+    let (k_ab, k_ba) = (sab / (n - 1.0) / (sbb / n), sab / (n - 1.0) / (saa / n));
+    // Population variance of r = x - k y: (Sxx - 2k Sxy + k^2 Syy) / n.
+    let s_ab = ((saa - 2.0 * k_ab * sab + k_ab * k_ab * sbb) / n).sqrt();
+    let s_ba = ((sbb - 2.0 * k_ba * sab + k_ba * k_ba * saa) / n).sqrt();
+    let (mut lc1, mut ug1, mut lc2, mut ug2) = (0f64, 0f64, 0f64, 0f64);
+    for (&x, &y) in a.iter().zip(b) {
+        let u1 = (x - k_ab * y) / s_ab;
+        let u2 = (y - k_ba * x) / s_ba;
+        lc1 += log_cosh(u1);
+        ug1 += u1 * (-(u1 * u1) / 2.0).exp();
+        lc2 += log_cosh(u2);
+        ug2 += u2 * (-(u2 * u2) / 2.0).exp();
+    }
+    (h_b + entropy_from(lc1 / n, ug1 / n)) - (h_a + entropy_from(lc2 / n, ug2 / n))
 }
 
 /// The most exogenous of the remaining variables `u` (columns of `x`).
@@ -66,11 +99,7 @@ fn most_exogenous(x: &[Vec<f64>], u: &[usize]) -> usize {
     let pairs: Vec<(usize, usize)> = (0..u.len()).flat_map(|a| (a + 1..u.len()).map(move |b| (a, b))).collect();
     let diffs: Vec<f64> = pairs
         .par_iter()
-        .map(|&(a, b)| {
-            let r_ab = residual(&std_cols[a], &std_cols[b]);
-            let r_ba = residual(&std_cols[b], &std_cols[a]);
-            (h[b] + scaled_entropy(&r_ab)) - (h[a] + scaled_entropy(&r_ba))
-        })
+        .map(|&(a, b)| pair_diff(&std_cols[a], &std_cols[b], h[a], h[b]))
         .collect();
     let mut m = vec![0f64; u.len()];
     for (&(a, b), &d) in pairs.iter().zip(&diffs) {
@@ -310,6 +339,44 @@ mod tests {
         assert!(check(&[vec![1.0, 2.0, 3.0], vec![1.0, 1.0, 1.0]], &names).unwrap_err().to_string().contains("column b is constant"));
         assert!(check(&[vec![1.0, 2.0], vec![2.0, 1.0]], &names).unwrap_err().to_string().contains("more rows"));
     }
+}
+
+/// n samples of x = (I - B)^-1 e for a random DAG B over p variables (edge probability 0.3,
+/// weights +-[0.5, 1.5]) and noise e = u^3, u uniform in [-1, 1]. Returns columns.
+pub fn sample_sparse_dag(p: usize, n: usize, seed: u64) -> Vec<Vec<f64>> {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut order: Vec<usize> = (0..p).collect();
+    for i in (1..p).rev() {
+        order.swap(i, rng.random_range(0..=i));
+    }
+    let mut b = vec![vec![0f64; p]; p];
+    for a in 0..p {
+        for c in 0..a {
+            if rng.random::<f64>() < 0.3 {
+                let sign = if rng.random::<bool>() { 1.0 } else { -1.0 };
+                b[order[a]][order[c]] = sign * rng.random_range(0.5..1.5);
+            }
+        }
+    }
+    let mut cols = vec![vec![0f64; n]; p];
+    for s in 0..n {
+        for &v in &order {
+            let e: f64 = rng.random_range(-1.0f64..1.0).powi(3);
+            cols[v][s] = e + (0..p).map(|u| b[v][u] * cols[u][s]).sum::<f64>();
+        }
+    }
+    cols
+}
+
+/// Write columns as a CSV with a header row v0, v1, ... (full precision).
+pub fn write_csv(path: &std::path::Path, cols: &[Vec<f64>]) -> Result<()> {
+    let mut text = (0..cols.len()).map(|i| format!("v{i}")).collect::<Vec<_>>().join(",") + "\n";
+    for s in 0..cols.first().map_or(0, Vec::len) {
+        text += &cols.iter().map(|c| format!("{:e}", c[s])).collect::<Vec<_>>().join(",");
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(|e| Error::io(path, e))
 }
 
 /// Read a CSV with a header row and one numeric column per variable: (names, columns).
