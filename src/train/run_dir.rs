@@ -47,7 +47,7 @@ impl RunDir {
         let path = logdir.map(Path::to_path_buf).unwrap_or_else(|| Self::default_path(cfg));
         let occupied = path.is_dir() && fs::read_dir(&path).map_err(|e| Error::io(&path, e))?.next().is_some();
         if occupied && !force {
-            return Err(Error::Msg(format!("run directory {} already holds a run; pass --resume to continue it or --force to overwrite it", path.display())));
+            return Err(Error::Msg(format!("run directory {} already holds a run; choose another --logdir, or pass --force to overwrite it", path.display())));
         }
         if occupied {
             fs::remove_dir_all(&path).map_err(|e| Error::io(&path, e))?;
@@ -125,7 +125,7 @@ mod tests {
         run.log([("step".to_string(), 2.0), ("loss".to_string(), 0.5)].into()).unwrap();
         assert_eq!(fs::read_to_string(dir.join("metrics.csv")).unwrap(), "loss,step\n,1\n0.5,2\n");
         let err = RunDir::create(&cfg, Some(&dir), false).err().unwrap();
-        assert!(err.to_string().contains("--resume") && dir.join("metrics.jsonl").exists());
+        assert!(err.to_string().contains("--force") && dir.join("metrics.jsonl").exists());
         RunDir::create(&cfg, Some(&dir), true).unwrap();
         assert!(!dir.join("metrics.jsonl").exists());
         fs::remove_dir_all(dir).ok();
