@@ -39,6 +39,8 @@ OPTIONS = {
     "video_split": Option("train", ("train", "eval", "all")),
     "gauge_step": Option(0.05, check=non_negative()),
     "max_steps": Option(500, check=positive_int()),
+    # For fault-tolerance tests: raise RuntimeError at this step of every episode (0: never).
+    "fault_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
     "seed": Option(None),
 }
 
@@ -137,6 +139,8 @@ class CartpoleFactors:
 
     def step(self, action):
         action = int(np.asarray(action).reshape(-1)[0])
+        if self.opts["fault_at_step"] and self.t + 1 == self.opts["fault_at_step"]:
+            raise RuntimeError(f"{self.name}: injected fault at step {self.t + 1}")
         if action not in (0, 1):
             raise ValueError(f"{self.name}: action must be 0 or 1, got {action}")
         self.main.step(action)

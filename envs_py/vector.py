@@ -12,6 +12,13 @@ episode that ended, plus ``reset_factors`` of the new one.
 Seeding: ``reset(seed=s)`` seeds copy i with ``s + i``, so n workers give the trajectories of
 n single environments seeded s, s+1, ... A worker that dies is reported with its exit code
 (``WorkerDied``), and never waited on forever.
+
+Faults: an exception inside ``env.step`` (MuJoCo's PhysicsError, say; not ValueError or
+TypeError, which mean a bad action) ends that episode
+instead of the run. The worker rebuilds its environment, resets it with a seed derived from
+the failed episode's, and reports the step as truncated with ``infos[i]["env_error"]``
+holding the task, the worker, the last reset seed and the traceback. Exceptions at construction or reset still
+raise ``EnvError`` in the parent.
 """
 
 import multiprocessing as mp
@@ -58,6 +65,7 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
+    seed, episode, last_obs, faults = None, 0, None, 0
     while True:
         try:
             cmd, arg = conn.recv()
@@ -65,17 +73,38 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
             return
         try:
             if cmd == "reset":
+                seed, episode = arg, 0
                 obs, info = env.reset(seed=arg)
-                slots[index] = obs
+                slots[index] = last_obs = obs
                 conn.send(("ok", info))
             elif cmd == "step":
-                obs, reward, terminated, truncated, info = env.step(arg)
+                try:
+                    obs, reward, terminated, truncated, info = env.step(arg)
+                except (ValueError, TypeError):
+                    raise  # a bad action is the caller's bug, not an env fault
+                except Exception:
+                    faults += 1
+                    message = f"{name} (worker {index}, reset seed {seed}, episode {episode} since): {traceback.format_exc()}"
+                    try:
+                        env.close()
+                    except Exception:
+                        pass
+                    env = make(name, **kwargs)
+                    new_obs, reset_info = env.reset(seed=None if seed is None else seed + 1_000_003 * faults)
+                    episode += 1
+                    info = {"env_error": message, "final_obs": np.asarray(last_obs).copy(),
+                            "final_factors": None, "factors": reset_info.get("factors"),
+                            "reset_factors": reset_info.get("factors")}
+                    slots[index] = last_obs = new_obs
+                    conn.send(("ok", (0.0, False, True, info)))
+                    continue
                 if terminated or truncated:
+                    episode += 1
                     info = dict(info, final_obs=np.asarray(obs).copy(), final_factors=info.get("factors"))
                     obs, reset_info = env.reset()
                     info["reset_factors"] = reset_info.get("factors")
                     info["factors"] = reset_info.get("factors")
-                slots[index] = obs
+                slots[index] = last_obs = obs
                 conn.send(("ok", (reward, terminated, truncated, info)))
             elif cmd == "close":
                 env.close()

@@ -195,3 +195,17 @@ def test_unknown_option_and_task_are_named():
         envs_py.make("dmc/cheetah_run", distractor="video_blurry")
     with pytest.raises(ValueError, match="unknown task 'dmc_pixels/cheetah'"):
         envs_py.make("dmc_pixels/cheetah")
+
+
+def test_an_env_exception_ends_the_episode_and_the_worker_goes_on():
+    vec = envs_py.make_vector("cartpole_factors", 2, fault_at_step=3)
+    vec.reset(seed=0)
+    for t in range(1, 3):
+        obs, r, term, trunc, infos = vec.step([0, 1])
+        assert not any("env_error" in i for i in infos)
+    obs, r, term, trunc, infos = vec.step([0, 1])
+    assert all(trunc) and all("injected fault at step 3" in i["env_error"] for i in infos)
+    assert "reset seed 0" in infos[0]["env_error"] and infos[0]["final_obs"].shape == (64, 64, 3)
+    obs, r, term, trunc, infos = vec.step([0, 1])  # the rebuilt env steps on
+    assert not any(trunc) and r[0] > 0
+    vec.close()

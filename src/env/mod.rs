@@ -99,6 +99,9 @@ pub struct VecStep {
     pub factors: Vec<Factors>,
     pub final_obs: Vec<Option<Tensor>>,
     pub final_factors: Vec<Option<Factors>>,
+    /// Where copy i's env raised inside `step` and was rebuilt: the message (task, worker,
+    /// seed, traceback). That step counts as truncated.
+    pub errors: Vec<Option<String>>,
 }
 
 /// n copies of a task. `step_async` hands the actions to the workers and returns at once,

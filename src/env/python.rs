@@ -302,7 +302,7 @@ impl VecEnv for PyVecEnv {
                 let terminated: Vec<bool> = out.get_item(2)?.call_method0("tolist")?.extract()?;
                 let truncated: Vec<bool> = out.get_item(3)?.call_method0("tolist")?.extract()?;
                 let infos = out.get_item(4)?;
-                let (mut factors, mut final_obs, mut final_factors) = (Vec::new(), Vec::new(), Vec::new());
+                let (mut factors, mut final_obs, mut final_factors, mut errors) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
                 for i in 0..self.n {
                     let info = infos.get_item(i)?;
                     factors.push(factors_of(py, &info, "factors")?.unwrap_or_default());
@@ -311,8 +311,9 @@ impl VecEnv for PyVecEnv {
                         Ok(o) => Some(obs_tensor(py, &o, spec.obs_dtype, &spec.obs_shape)?),
                         Err(_) => None,
                     });
+                    errors.push(info.get_item("env_error").ok().map(|e| e.to_string()));
                 }
-                Ok(VecStep { obs, reward, terminated, truncated, factors, final_obs, final_factors })
+                Ok(VecStep { obs, reward, terminated, truncated, factors, final_obs, final_factors, errors })
             };
             run().map_err(|e| env_error(&spec.task, py, e))
         })

@@ -21,6 +21,8 @@ pub struct Collector {
     finished: Vec<f64>,
     /// Env steps so far (agent steps times action repeat, summed over copies).
     pub env_steps: u64,
+    /// Env exceptions survived so far (each ended an episode; the env was rebuilt).
+    pub faults: u64,
 }
 
 impl Collector {
@@ -31,16 +33,21 @@ impl Collector {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector { env, obs, returns: vec![0.0; n], finished: Vec::new(), env_steps: 0 })
+        Ok(Collector { env, obs, returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
     }
 
-    /// Step every copy with `actions` (n, A) and record the transitions.
+    /// Step every copy with `actions` (n, A) and record the transitions. An env that raised
+    /// ends its episode there (truncated) and goes on rebuilt; the fault is logged.
     pub fn step(&mut self, actions: &Tensor, replay: &mut SequenceReplay) -> Result<()> {
         let out = self.env.step(actions)?;
         let next = frames(&out.obs)?;
         for i in 0..next.len() {
             let action = actions.get(i)?.to_vec1::<f32>()?;
             let done = out.terminated[i] || out.truncated[i];
+            if let Some(message) = &out.errors[i] {
+                self.faults += 1;
+                eprintln!("warning: environment fault, episode ended and env rebuilt: {}", message.trim_end());
+            }
             let last = match &out.final_obs[i] {
                 Some(f) if done => f.flatten_all()?.to_vec1::<u8>()?,
                 _ => next[i].clone(),

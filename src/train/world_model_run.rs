@@ -84,6 +84,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
                 sums.insert("return".into(), returns.iter().sum::<f64>() / returns.len() as f64);
             }
             sums.insert("env_steps".into(), collector.env_steps as f64);
+            sums.insert("env_faults".into(), collector.faults as f64);
             sums.insert("updates".into(), updates as f64);
             sums.insert("updates_per_s".into(), t.updates as f64 / burst.elapsed().as_secs_f64());
             sums.insert("env_steps_per_s".into(), collector.env_steps as f64 / start.elapsed().as_secs_f64());

@@ -1,0 +1,66 @@
+//! `cip train` and `cip probe` as a user runs them: the real binary, the real env through
+//! the bridge, a short run.
+
+use std::path::Path;
+use std::process::Command;
+
+fn cip(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_cip")).args(args).current_dir(env!("CARGO_MANIFEST_DIR")).output().expect("run cip")
+}
+
+/// A tiny world-model run on cartpole_factors.
+const TINY: &[&str] = &[
+    "--set", "train.env_steps=240", "--set", "train.prefill=120", "--set", "train.update_every=60", "--set", "train.updates=2",
+    "--set", "train.batch=2", "--set", "train.length=6", "--set", "train.checkpoint_every=120",
+    "--set", "world_model.pixels.depth=4", "--set", "world_model.hidden=32", "--set", "world_model.vis_frames=4",
+];
+
+fn train(dir: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["train", "--config", "configs/wm_cartpole_factors.toml", "--logdir", dir.to_str().unwrap(), "--force"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(extra);
+    cip(&args)
+}
+
+#[test]
+fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
+    let dir = std::env::temp_dir().join(format!("cip-train-{}", std::process::id()));
+    let out = train(&dir, &["--set", "env.options.fault_at_step=9"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("injected fault at step 9") && stderr.contains("reset seed"), "{stderr}");
+    for file in ["config.toml", "metrics.jsonl", "metrics.csv", "plots/learning_curves.png"] {
+        assert!(dir.join(file).exists(), "{file} missing");
+    }
+    let last = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().last().unwrap().to_string();
+    let row: serde_json::Value = serde_json::from_str(&last).unwrap();
+    assert!(row["env_faults"].as_f64().unwrap() > 0.0 && row["recon"].as_f64().unwrap().is_finite(), "{row}");
+    let checkpoints: Vec<_> = std::fs::read_dir(dir.join("checkpoints")).unwrap().collect();
+    assert_eq!(checkpoints.len(), 2, "checkpoints at 120 and 240 env steps");
+    assert!(std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")));
+    // The probe collects with the run's env options: probe a run without injected faults.
+    assert!(train(&dir, &[]).status.success());
+    let probe = cip(&["probe", "--run", dir.to_str().unwrap(), "--episodes", "6"]);
+    assert!(probe.status.success(), "{}", String::from_utf8_lossy(&probe.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("probe.json")).unwrap()).unwrap();
+    assert!(report["r2"]["ar"]["cartpole"].is_number() && dir.join("plots/probe.png").exists());
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn bad_input_is_a_clear_error_with_a_nonzero_exit() {
+    let dir = std::env::temp_dir().join(format!("cip-bad-{}", std::process::id()));
+    for (extra, message) in [
+        (vec!["--set", "train.batchsize=3"], "train.batchsize: unknown key; did you mean `train.batch`?"),
+        (vec!["--set", "train.batch=0"], "train.batch: must be at least 1"),
+        (vec!["--set", "env.options.videos=/no/such/videos"], "env.options.videos"),
+        (vec!["--set", "env.options.backgrond=video"], "unknown option 'backgrond'; did you mean 'background'?"),
+    ] {
+        let out = train(&dir, &extra);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{extra:?}: {stderr}");
+        assert!(stderr.contains(message), "{extra:?}: {stderr}");
+        assert!(!stderr.contains("panicked") && !stderr.contains("RUST_BACKTRACE"), "{stderr}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
