@@ -92,3 +92,79 @@ pub fn read_state(dir: &Path) -> Result<serde_json::Value> {
     let text = fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     serde_json::from_str(&text).map_err(|e| Error::Msg(format!("{}: {e}", path.display())))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn params(seed: u64, width: usize) -> Params {
+        let p = Params::new(seed);
+        let vb = p.builder(&Device::Cpu);
+        candle_nn::linear(3, width, vb.pp("net.fc")).unwrap();
+        p
+    }
+
+    fn values(p: &Params) -> Vec<f32> {
+        p.vars().iter().flat_map(|(_, v)| v.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect()
+    }
+
+    fn run_dir(tag: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("cip-ckpt-{tag}-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn round_trip_and_the_last_k_are_kept() {
+        let dir = run_dir("rt");
+        let a = params(0, 4);
+        for step in [10, 20, 30] {
+            save(&dir, step, &[("model", weights(&a))], &serde_json::json!({"step": step}), 2).unwrap();
+        }
+        let kept = list(&dir).unwrap();
+        assert_eq!(kept.len(), 2);
+        let b = params(1, 4);
+        assert_ne!(values(&a), values(&b));
+        let last = latest(&dir).unwrap();
+        restore(&b, &read(&last, "model").unwrap(), &last).unwrap();
+        assert_eq!(values(&a), values(&b));
+        assert_eq!(read_state(&last).unwrap()["step"], 30);
+        assert!(read(&last, "model").unwrap().contains_key("net.fc.weight"), "names stay readable");
+        fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn an_interrupted_write_leaves_the_previous_checkpoint_loadable() {
+        let dir = run_dir("kill");
+        let a = params(0, 4);
+        save(&dir, 10, &[("model", weights(&a))], &serde_json::json!({}), 3).unwrap();
+        // A writer killed mid-way leaves only a temporary directory with a truncated file.
+        let tmp = dir.join("checkpoints/.tmp-step_0000000020");
+        fs::create_dir_all(&tmp).unwrap();
+        let bytes = fs::read(dir.join("checkpoints/step_0000000010/model.safetensors")).unwrap();
+        fs::write(tmp.join("model.safetensors"), &bytes[..bytes.len() / 2]).unwrap();
+        let last = latest(&dir).unwrap();
+        assert!(last.ends_with("step_0000000010"));
+        restore(&params(1, 4), &read(&last, "model").unwrap(), &last).unwrap();
+        fs::remove_dir_all(dir).ok();
+    }
+
+    #[test]
+    fn truncated_and_mismatched_checkpoints_are_refused_and_load_nothing() {
+        let dir = run_dir("bad");
+        save(&dir, 10, &[("model", weights(&params(0, 4)))], &serde_json::json!({}), 3).unwrap();
+        let last = latest(&dir).unwrap();
+        let other = params(1, 5);
+        let before = values(&other);
+        let err = restore(&other, &read(&last, "model").unwrap(), &last).unwrap_err().to_string();
+        assert!(err.contains("net.fc") && err.contains("shape"), "{err}");
+        assert_eq!(values(&other), before, "nothing was half-loaded");
+        let file = last.join("model.safetensors");
+        let bytes = fs::read(&file).unwrap();
+        fs::write(&file, &bytes[..bytes.len() - 7]).unwrap();
+        let err = read(&last, "model").unwrap_err().to_string();
+        assert!(err.contains("cannot read checkpoint") && err.contains("model.safetensors"), "{err}");
+        fs::remove_dir_all(dir).ok();
+    }
+}
