@@ -50,7 +50,12 @@ def _space_spec(space) -> dict:
 
 
 def _worker(index: int, name: str, kwargs: dict, conn) -> None:
+    import signal
+
     from . import make
+
+    # Ctrl-C is the parent's to handle: it checkpoints, then closes the workers.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     try:
         env = make(name, **kwargs)

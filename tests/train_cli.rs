@@ -64,3 +64,25 @@ fn bad_input_is_a_clear_error_with_a_nonzero_exit() {
     }
     std::fs::remove_dir_all(dir).ok();
 }
+
+#[test]
+fn sigterm_writes_a_checkpoint_before_exit() {
+    let dir = std::env::temp_dir().join(format!("cip-sigterm-{}", std::process::id()));
+    let mut args = vec!["train", "--config", "configs/wm_cartpole_factors.toml", "--logdir", dir.to_str().unwrap(), "--force"];
+    args.extend_from_slice(TINY);
+    args.extend_from_slice(&["--set", "train.env_steps=100000", "--set", "train.checkpoint_every=100000"]);
+    let child = Command::new(env!("CARGO_BIN_EXE_cip")).args(&args).current_dir(env!("CARGO_MANIFEST_DIR")).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    // Wait until the run is training (its first metrics row), then ask it to stop.
+    let start = std::time::Instant::now();
+    while !dir.join("metrics.jsonl").exists() {
+        assert!(start.elapsed().as_secs() < 120, "the run never logged");
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success(), "exit {:?}", out.status);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("stopped by a signal"));
+    let checkpoints: Vec<_> = std::fs::read_dir(dir.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(checkpoints.len(), 1, "{checkpoints:?}");
+    std::fs::remove_dir_all(dir).ok();
+}

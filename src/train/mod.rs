@@ -9,5 +9,6 @@ pub mod plots;
 pub mod probe_run;
 pub mod replay;
 pub mod run_dir;
+pub mod signals;
 pub mod tensorboard;
 pub mod world_model_run;

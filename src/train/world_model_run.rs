@@ -64,7 +64,13 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
     let (mut updates, mut next_update, mut next_checkpoint) = (0u64, t.prefill as u64, t.checkpoint_every as u64);
     let start = Instant::now();
     println!("run directory: {}", run.path.display());
+    crate::train::signals::install();
     while collector.env_steps < t.env_steps as u64 {
+        if crate::train::signals::stop_requested() {
+            save_checkpoint(run, cfg, &learner, collector.env_steps, updates)?;
+            println!("stopped by a signal at {} env steps; checkpoint written", collector.env_steps);
+            return Ok(());
+        }
         let rows: Vec<f32> = (0..n).flat_map(|_| random_action(&spec.action, &mut action_rng)).collect();
         collector.step(&Tensor::from_vec(rows, (n, action_dim), &device)?, &mut replay)?;
         if collector.env_steps >= next_update && replay.windows(t.length) > 0 {
