@@ -38,6 +38,26 @@ pub fn std(a: &[f64]) -> f64 {
     (a.iter().map(|v| (v - m).powi(2)).sum::<f64>() / a.len() as f64).sqrt()
 }
 
+/// `v` less its mean.
+pub fn centred(v: &[f64]) -> Vec<f64> {
+    let m = mean(v);
+    v.iter().map(|a| a - m).collect()
+}
+
+/// The Gram matrix X^T X of the columns (k x k, row-major).
+pub fn gram<C: AsRef<[f64]>>(cols: &[C]) -> Vec<f64> {
+    let k = cols.len();
+    let mut g = vec![0f64; k * k];
+    for i in 0..k {
+        for j in 0..=i {
+            let v = dot(cols[i].as_ref(), cols[j].as_ref());
+            g[i * k + j] = v;
+            g[j * k + i] = v;
+        }
+    }
+    g
+}
+
 /// Ordinary least squares of y on the columns `x` (each of length n), with an intercept if
 /// asked: the coefficients of the columns.
 pub fn ols(x: &[&[f64]], y: &[f64], intercept: bool) -> Vec<f64> {
@@ -45,20 +65,9 @@ pub fn ols(x: &[&[f64]], y: &[f64], intercept: bool) -> Vec<f64> {
     if k == 0 {
         return Vec::new();
     }
-    let centre = |v: &[f64]| -> Vec<f64> {
-        let m = if intercept { mean(v) } else { 0.0 };
-        v.iter().map(|a| a - m).collect()
-    };
+    let centre = |v: &[f64]| if intercept { centred(v) } else { v.to_vec() };
     let xc: Vec<Vec<f64>> = x.iter().map(|c| centre(c)).collect();
     let yc = centre(y);
-    let mut g = vec![0f64; k * k];
-    for i in 0..k {
-        for j in 0..=i {
-            let v = dot(&xc[i], &xc[j]);
-            g[i * k + j] = v;
-            g[j * k + i] = v;
-        }
-    }
     let b: Vec<f64> = xc.iter().map(|c| dot(c, &yc)).collect();
-    cholesky_solve(&g, k, &b, 1)
+    cholesky_solve(&gram(&xc), k, &b, 1)
 }

@@ -12,7 +12,7 @@
 use rayon::prelude::*;
 
 use crate::error::{Error, Result};
-use crate::linalg::{dot, mean, ols, std};
+use crate::linalg::{centred, dot, gram, mean, ols, std};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lingam {
@@ -199,20 +199,9 @@ fn lasso_lars_path(g: &[f64], xy: &[f64], k: usize, n: usize) -> Vec<Vec<f64>> {
 /// breakpoint of the lasso path with the lowest BIC, the noise variance estimated by OLS.
 fn lasso_bic(x: &[Vec<f64>], y: &[f64]) -> Vec<f64> {
     let (k, n) = (x.len(), y.len());
-    let xc: Vec<Vec<f64>> = x.iter().map(|c| {
-        let m = mean(c);
-        c.iter().map(|v| v - m).collect()
-    }).collect();
-    let ym = mean(y);
-    let yc: Vec<f64> = y.iter().map(|v| v - ym).collect();
-    let mut g = vec![0f64; k * k];
-    for i in 0..k {
-        for j in 0..=i {
-            let v = dot(&xc[i], &xc[j]);
-            g[i * k + j] = v;
-            g[j * k + i] = v;
-        }
-    }
+    let xc: Vec<Vec<f64>> = x.iter().map(|c| centred(c)).collect();
+    let yc = centred(y);
+    let g = gram(&xc);
     let xy: Vec<f64> = xc.iter().map(|c| dot(c, &yc)).collect();
     let rss = |coef: &[f64]| -> f64 {
         (0..n).map(|s| (yc[s] - (0..k).map(|j| xc[j][s] * coef[j]).sum::<f64>()).powi(2)).sum()
@@ -322,10 +311,9 @@ mod tests {
         let cols = chain(500, 1);
         let (x, y) = (&cols[1..], &cols[0]);
         let full = ols(&x.iter().map(Vec::as_slice).collect::<Vec<_>>(), y, true);
-        let xc: Vec<Vec<f64>> = x.iter().map(|c| { let m = mean(c); c.iter().map(|v| v - m).collect() }).collect();
-        let ym = mean(y);
-        let yc: Vec<f64> = y.iter().map(|v| v - ym).collect();
-        let g: Vec<f64> = (0..2).flat_map(|i| (0..2).map(move |j| (i, j))).map(|(i, j)| dot(&xc[i], &xc[j])).collect();
+        let xc: Vec<Vec<f64>> = x.iter().map(|c| centred(c)).collect();
+        let yc = centred(y);
+        let g = gram(&xc);
         let xy: Vec<f64> = xc.iter().map(|c| dot(c, &yc)).collect();
         let path = lasso_lars_path(&g, &xy, 2, 500);
         assert_eq!(path[0], vec![0.0, 0.0]);
