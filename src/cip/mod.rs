@@ -1,4 +1,6 @@
-//! Causal Information Prioritization (CIP paper, Section 4): causal discovery for the
-//! state-vector mode, counterfactual augmentation and causal action empowerment.
+//! Causal Information Prioritization (CIP paper, Section 4): counterfactual augmentation,
+//! causal action empowerment, and causal discovery (DirectLiNGAM) for the state-vector mode.
 
+pub mod augment;
+pub mod empowerment;
 pub mod lingam;

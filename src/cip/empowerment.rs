@@ -1,0 +1,49 @@
+//! Causal action empowerment (CIP Sec. 4.2, Eq. 6-9).
+//!
+//! The empowerment of the causal policy is estimated per transition as
+//! E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) (Eq. 8), q an inverse dynamics model
+//! trained by maximum likelihood on real transitions; the actor and critic then use the
+//! reward r_t + alpha E_t (Eq. 9). In state mode each action dimension i is weighted by its
+//! causal weight w_i (Eq. 6-7).
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::world_model::mi::{Conditional, Target};
+
+/// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) (CIP Eq. 8).
+pub fn empowerment(log_q: &Tensor, log_pi: &Tensor) -> Result<Tensor> {
+    log_q - log_pi
+}
+
+/// sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)): Eq. 8 with the per-dimension causal
+/// weights of Eq. 6-7, from per-dimension log-probabilities (..., A) and weights (A,).
+pub fn weighted_empowerment(log_q: &Tensor, log_pi: &Tensor, weights: &Tensor) -> Result<Tensor> {
+    (log_q - log_pi)?.broadcast_mul(weights)?.sum(D::Minus1)
+}
+
+/// The reward the actor and critic learn from: r_t + alpha E_t (CIP Eq. 9).
+pub fn empowered_reward(reward: &Tensor, empowerment: &Tensor, alpha: f64) -> Result<Tensor> {
+    reward + (empowerment * alpha)?
+}
+
+/// The inverse dynamics model q(a_t | s_t, s_t+1), on latents or state vectors.
+pub struct InverseDynamics {
+    q: Conditional,
+}
+
+impl InverseDynamics {
+    pub fn new(vb: VarBuilder, state_dim: usize, action: Target, hidden: &[usize]) -> Result<Self> {
+        Ok(InverseDynamics { q: Conditional::new(vb, 2 * state_dim, action, hidden)? })
+    }
+
+    /// log q(a | s, s') per row.
+    pub fn log_prob(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.q.log_prob(&Tensor::cat(&[s, s_next], D::Minus1)?, a)
+    }
+
+    /// The maximum-likelihood loss on (detached) real transitions.
+    pub fn loss(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.log_prob(&s.detach(), &s_next.detach(), &a.detach())?.mean(0)?.neg()
+    }
+}
