@@ -71,8 +71,8 @@ class _Cartpole:
         return bool(abs(x) > X_LIMIT or abs(theta) > THETA_LIMIT)
 
 
-def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, colour) -> None:
-    """Cart as a box on a rail, pole as a thick line, inside rows [top, top + height)."""
+def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, colour, pole_colour) -> None:
+    """Cart as a box on a rail, pole as a 3-pixel line, inside rows [top, top + height)."""
     x, _, theta, _ = state
     cx = int(round(SIZE / 2 + x * scale))
     rail = top + height - 3
@@ -84,7 +84,7 @@ def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, sc
         px = int(round(cx + s * pole * np.sin(theta)))
         py = int(round(rail - cart_h - s * pole * np.cos(theta)))
         if top <= py < top + height:
-            img[py, max(px - 1, 0):max(min(px + 1, SIZE), 0)] = (235, 200, 60)
+            img[py, max(px - 1, 0):max(min(px + 2, SIZE), 0)] = pole_colour
 
 
 class CartpoleFactors:
@@ -108,8 +108,8 @@ class CartpoleFactors:
         img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
         if self.player is not None:
             img[:] = self.player.current() // 2
-        _draw_cartpole(img, self.main.state, 0, 36, 12.0, (80, 140, 255))
-        _draw_cartpole(img, self.other.state, 37, 23, 9.0, (200, 90, 220))
+        _draw_cartpole(img, self.main.state, 0, 36, 12.0, (80, 140, 255), (235, 200, 60))
+        _draw_cartpole(img, self.other.state, 37, 23, 9.0, (200, 90, 220), (240, 140, 250))
         img[1:7, SIZE - 7:SIZE - 1] = LIGHT_COLOURS[self.light]
         img[SIZE - 4:SIZE - 1, 1:SIZE - 1] = (40, 40, 40)
         img[SIZE - 4:SIZE - 1, 1:1 + int(round(self.gauge * (SIZE - 2)))] = (250, 250, 250)
