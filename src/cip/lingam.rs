@@ -36,10 +36,12 @@ const K1: f64 = 79.047;
 const K2: f64 = 7.4129;
 const GAMMA: f64 = 0.37457;
 
-/// log cosh(v) = |v| + log(1 + exp(-2|v|)) - log 2, with one exponential.
+/// log cosh(v) = |v| + log(1 + exp(-2|v|)) - log 2: one exponential and one logarithm of a
+/// number in (1, 2], whose absolute error (what a mean over samples needs) is that of
+/// log1p at a fraction of glibc's log1p cost.
 fn log_cosh(v: f64) -> f64 {
     let a = v.abs();
-    a + (-2.0 * a).exp().ln_1p() - std::f64::consts::LN_2
+    a + (1.0 + (-2.0 * a).exp()).ln() - std::f64::consts::LN_2
 }
 
 /// Maximum-entropy approximation of the differential entropy of a standardised variable,
