@@ -1,6 +1,7 @@
 //! ifactor-cip: an IFactor-style four-block world model with Causal Information
 //! Prioritization, on candle. See `DESIGN.md` in the docs for the map of the crate.
 
+pub mod agent;
 pub mod alloc;
 pub mod bench;
 pub mod cip;

@@ -1,0 +1,4 @@
+//! The agents: actor-critic in imagination (pixel mode) and SAC (state mode). So far, the
+//! action distributions both use.
+
+pub mod policy;

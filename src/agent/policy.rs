@@ -1,0 +1,166 @@
+//! Action distributions for the actors (DESIGN 5.1, 5.2): a tanh-squashed diagonal Normal
+//! for continuous actions, trained by backpropagation through its reparameterised samples,
+//! and a one-hot categorical for discrete ones (REINFORCE, or straight-through gradients).
+//! Noise comes from the seeded [`Noise`] source.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use crate::nn::{log_softmax, softplus, Act, Mlp};
+use crate::train::noise::Noise;
+
+/// log(1 - tanh(u)^2), computed stably as 2 (log 2 - u - softplus(-2u)).
+fn log_tanh_jacobian(u: &Tensor) -> Result<Tensor> {
+    ((softplus(&(u * -2.0)?)?.neg()? - u)? + std::f64::consts::LN_2)? * 2.0
+}
+
+/// A sampled action with its log-probability, per dimension where that is defined.
+pub struct Sample {
+    /// The action the env takes: in [-1, 1] for tanh-Normal, one-hot for categorical.
+    pub action: Tensor,
+    /// log pi(a | s) summed over dimensions, shape (B,).
+    pub log_prob: Tensor,
+    /// Per-dimension log-probabilities (B, A) of the factorised tanh-Normal (with each
+    /// dimension's tanh correction), for the causally weighted entropy of DESIGN 5.2.
+    pub log_prob_dims: Option<Tensor>,
+    /// Entropy of the categorical distribution (B,), for the entropy bonus.
+    pub entropy: Option<Tensor>,
+}
+
+/// pi(a | s) = tanh(N(mean(s), std(s))), std = softplus(.) + min_std.
+pub struct TanhNormal {
+    net: Mlp,
+    dim: usize,
+    min_std: f64,
+}
+
+impl TanhNormal {
+    pub fn new(vb: VarBuilder, input: usize, hidden: &[usize], dim: usize, min_std: f64) -> Result<Self> {
+        Ok(TanhNormal { net: Mlp::new(vb, input, hidden, 2 * dim, Act::Elu)?, dim, min_std })
+    }
+
+    fn stats(&self, s: &Tensor) -> Result<(Tensor, Tensor)> {
+        let out = self.net.forward(s)?;
+        let mean = out.narrow(D::Minus1, 0, self.dim)?;
+        let std = (softplus(&out.narrow(D::Minus1, self.dim, self.dim)?)? + self.min_std)?;
+        Ok((mean, std))
+    }
+
+    /// A reparameterised sample: gradients reach the policy through the action.
+    pub fn sample(&self, s: &Tensor, noise: &mut Noise) -> Result<Sample> {
+        let (mean, std) = self.stats(s)?;
+        let eps = noise.normal(mean.shape(), mean.device())?;
+        let u = (&mean + (&std * &eps)?)?;
+        let gauss = (((eps.sqr()? * -0.5)? - std.log()?)? - 0.5 * (2.0 * std::f64::consts::PI).ln())?;
+        let dims = (gauss - log_tanh_jacobian(&u)?)?;
+        Ok(Sample { action: u.tanh()?, log_prob: dims.sum(D::Minus1)?, log_prob_dims: Some(dims), entropy: None })
+    }
+
+    /// The deterministic action tanh(mean), for evaluation.
+    pub fn mode(&self, s: &Tensor) -> Result<Tensor> {
+        self.stats(s)?.0.tanh()
+    }
+}
+
+/// pi(a | s) = Categorical(softmax(logits(s))), actions as one-hot vectors.
+pub struct OneHotCategorical {
+    net: Mlp,
+    n: usize,
+    /// Straight-through gradients: the one-hot sample carries the gradient of the
+    /// probabilities (one_hot + p - stopgrad(p)).
+    pub straight_through: bool,
+}
+
+impl OneHotCategorical {
+    pub fn new(vb: VarBuilder, input: usize, hidden: &[usize], n: usize, straight_through: bool) -> Result<Self> {
+        Ok(OneHotCategorical { net: Mlp::new(vb, input, hidden, n, Act::Elu)?, n, straight_through })
+    }
+
+    /// Sample by inverting the CDF at a seeded uniform draw per row.
+    pub fn sample(&self, s: &Tensor, noise: &mut Noise) -> Result<Sample> {
+        let logp = log_softmax(&self.net.forward(s)?)?;
+        let probs = logp.exp()?;
+        let rows = probs.dim(0)?;
+        let p = probs.to_vec2::<f32>()?;
+        let u = noise.uniform(&(rows,).into(), s.device())?.to_vec1::<f32>()?;
+        let mut one_hot = vec![0f32; rows * self.n];
+        for (r, (pr, &ur)) in p.iter().zip(&u).enumerate() {
+            let mut acc = 0f32;
+            let k = pr.iter().position(|&q| {
+                acc += q;
+                ur < acc
+            });
+            one_hot[r * self.n + k.unwrap_or(self.n - 1)] = 1.0;
+        }
+        let hard = Tensor::from_vec(one_hot, (rows, self.n), s.device())?;
+        let log_prob = (&hard * &logp)?.sum(D::Minus1)?;
+        let entropy = (&probs * &logp)?.sum(D::Minus1)?.neg()?;
+        let action = if self.straight_through { (&hard + (&probs - probs.detach())?)? } else { hard };
+        Ok(Sample { action, log_prob, log_prob_dims: None, entropy: Some(entropy) })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::params::Params;
+    use candle_core::Device;
+
+    #[test]
+    fn tanh_normal_actions_are_valid_and_its_losses_have_finite_gradients() {
+        let params = Params::new(0);
+        let pi = TanhNormal::new(params.builder(&Device::Cpu), 5, &[16], 3, 0.1).unwrap();
+        let mut noise = Noise::new(1);
+        let s = noise.normal(&(64, 5).into(), &Device::Cpu).unwrap();
+        let sample = pi.sample(&s, &mut noise).unwrap();
+        let a = sample.action.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(a.iter().all(|v| v.abs() <= 1.0) && a.len() == 192);
+        // A backprop-through-dynamics style loss: maximise a function of the action, minus entropy.
+        let loss = ((sample.action.sum_all().unwrap().neg().unwrap()) + sample.log_prob.mean_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in params.vars() {
+            let g = grads.get(&var).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(g.is_finite() && g > 0.0, "{name}: {g}");
+        }
+        // The per-dimension log-probs add up to the joint one.
+        let joint = sample.log_prob_dims.unwrap().sum(D::Minus1).unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(joint, sample.log_prob.to_vec1::<f32>().unwrap());
+    }
+
+    #[test]
+    fn tanh_correction_matches_the_change_of_variables() {
+        // 1-d: log p(a) = log N(u) - log(1 - tanh(u)^2) with a = tanh(u).
+        let u = Tensor::new(&[-3.0f32, -0.5, 0.0, 1.2, 4.0], &Device::Cpu).unwrap();
+        let got = log_tanh_jacobian(&u).unwrap().to_vec1::<f32>().unwrap();
+        for (i, &x) in [-3.0f32, -0.5, 0.0, 1.2, 4.0].iter().enumerate() {
+            assert!((got[i] - (1.0 - x.tanh().powi(2)).ln()).abs() < 1e-4, "{x}: {}", got[i]);
+        }
+    }
+
+    #[test]
+    fn categorical_samples_are_one_hot_follow_the_probabilities_and_reinforce_has_gradients() {
+        let params = Params::new(2);
+        let pi = OneHotCategorical::new(params.builder(&Device::Cpu), 4, &[16], 2, false).unwrap();
+        let mut noise = Noise::new(3);
+        let s = Tensor::zeros((4000, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let sample = pi.sample(&s, &mut noise).unwrap();
+        let a = sample.action.to_vec2::<f32>().unwrap();
+        assert!(a.iter().all(|r| r.iter().sum::<f32>() == 1.0 && r.iter().all(|&v| v == 0.0 || v == 1.0)));
+        let p0 = sample.log_prob.exp().unwrap().to_vec1::<f32>().unwrap();
+        let freq = a.iter().filter(|r| r[0] == 1.0).count() as f32 / 4000.0;
+        let prob_first = if a[0][0] == 1.0 { p0[0] } else { 1.0 - p0[0] };
+        assert!((freq - prob_first).abs() < 0.03, "frequency {freq}, probability {prob_first}");
+        // REINFORCE with a baseline and an entropy bonus.
+        let advantage = noise.normal(&(4000,).into(), &Device::Cpu).unwrap();
+        let loss = ((&sample.log_prob * &advantage).unwrap().mean_all().unwrap().neg().unwrap() - (sample.entropy.unwrap().mean_all().unwrap() * 1e-3).unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in params.vars() {
+            let g = grads.get(&var).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(g.is_finite(), "{name}: {g}");
+        }
+        let st = OneHotCategorical { straight_through: true, ..pi };
+        let sample = st.sample(&s.narrow(0, 0, 8).unwrap(), &mut noise).unwrap();
+        let g = sample.action.sum(0).unwrap().narrow(0, 0, 1).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(params.vars().iter().any(|(_, v)| g.get(v).is_some()), "straight-through passes gradients");
+    }
+}
