@@ -1,4 +1,5 @@
 //! The agents: actor-critic in imagination (pixel mode) and SAC (state mode). So far, the
-//! action distributions both use.
+//! action distributions and the lambda-returns they learn from.
 
 pub mod policy;
+pub mod returns;
