@@ -16,7 +16,7 @@
 //! rho^2 / (1 - rho^2): an upper bound, but not a tight one (1.78 nats against 0.51 at
 //! rho = 0.8). The tests check both against these closed forms.
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use rand::seq::SliceRandom;
 
@@ -87,7 +87,7 @@ pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, perm: &Tensor) -> Result<Te
 pub fn permutation(n: usize, rng: &mut impl rand::Rng, device: &candle_core::Device) -> Result<Tensor> {
     let mut idx: Vec<u32> = (0..n as u32).collect();
     idx.shuffle(rng);
-    Tensor::from_vec(idx, n, device)?.to_dtype(DType::U32)
+    Tensor::from_vec(idx, n, device)
 }
 
 #[cfg(test)]

@@ -169,7 +169,8 @@ impl WorldModel {
         let mut est_loss = Tensor::zeros((), candle_core::DType::F32, x.device())?;
         if t > 1 {
             let later = &rollout.states[1..];
-            let prev_full = self.stacked(&rollout.states[..t - 1], &all, false)?.expect("ar is on").detach();
+            // Time-major stacking: the states of steps 0..T-1 are the first (T-1) B rows.
+            let prev_full = full.narrow(0, 0, (t - 1) * b)?.detach();
             let a_prev = Tensor::cat(&prev_actions[1..], 0)?;
             let r_t = rewards.narrow(0, b, (t - 1) * b)?.unsqueeze(1)?;
             let sr_t = sr.narrow(0, b, (t - 1) * b)?.detach();
