@@ -14,9 +14,11 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
+use crate::agent::config::ActorCriticConfig;
+use crate::cip::config::CipConfig;
 use crate::env::{EnvOptions, OptionValue};
 use crate::error::{Error, Result};
-use crate::world_model::config::WorldModelConfig;
+use crate::world_model::config::{WorldModelConfig, BLOCKS};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -71,26 +73,58 @@ impl Default for TrainConfig {
     }
 }
 
+/// Evaluation on env copies of their own, with the actor's mode (no exploration).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalConfig {
+    /// Env steps between evaluations (0: only at the end).
+    pub every: usize,
+    pub episodes: usize,
+    /// Also evaluate a uniformly random policy once at the start, for comparison.
+    pub random_baseline: bool,
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { every: 10_000, episodes: 10, random_baseline: true }
+    }
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Config {
     /// Preset name, used in the default run directory name.
     pub name: String,
     pub seed: u64,
-    /// What `cip train` runs: `world_model` (random actions, world model only).
+    /// What `cip train` runs: one of [`AGENTS`].
     pub agent: String,
     pub env: EnvConfig,
     pub train: TrainConfig,
+    pub eval: EvalConfig,
     pub world_model: WorldModelConfig,
+    pub actor_critic: ActorCriticConfig,
+    pub cip: CipConfig,
 }
 
 impl Default for Config {
     fn default() -> Self {
-        Config { name: "run".into(), seed: 0, agent: "world_model".into(), env: EnvConfig::default(), train: TrainConfig::default(), world_model: WorldModelConfig::default() }
+        Config {
+            name: "run".into(),
+            seed: 0,
+            agent: "cip".into(),
+            env: EnvConfig::default(),
+            train: TrainConfig::default(),
+            eval: EvalConfig::default(),
+            world_model: WorldModelConfig::default(),
+            actor_critic: ActorCriticConfig::default(),
+            cip: CipConfig::default(),
+        }
     }
 }
 
-pub const AGENTS: &[&str] = &["world_model"];
+/// `world_model`: random actions, the world model alone. `dreamer`, `ifactor`, `cip`: the
+/// pixel agents of DESIGN 5.1.
+pub const AGENTS: &[&str] = &["world_model", "dreamer", "ifactor", "cip"];
 const TASK_FAMILIES: &[&str] = &["dmc/", "dmc_state/", "gym/", "metaworld/", "metaworld_sparse/"];
 
 /// Edit distance, for "did you mean" hints.
@@ -260,7 +294,21 @@ impl Config {
                 return Err(Error::config("env.options.videos", format!("video directory {dir:?} does not exist")));
             }
         }
-        self.world_model.validate().map_err(|(key, message)| Error::Config { key, message })
+        if self.eval.episodes == 0 {
+            return Err(Error::config("eval.episodes", "must be at least 1"));
+        }
+        if self.agent == "dreamer" {
+            if let Some(b) = (1..4).find(|&b| self.world_model.blocks.get(b).on()) {
+                return Err(Error::config(
+                    format!("world_model.blocks.{}", BLOCKS[b]),
+                    "the dreamer agent has one latent block (ar); switch the others off with deter = 0, stoch = 0 (configs/dreamer_*.toml do)",
+                ));
+            }
+        }
+        let named = |(key, message)| Error::Config { key, message };
+        self.world_model.validate().map_err(named)?;
+        self.actor_critic.validate().map_err(named)?;
+        self.cip.validate().map_err(named)
     }
 }
 

@@ -21,7 +21,7 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Train: `agent = "world_model"` collects random-action data and trains the world model.
+    /// Train a pixel agent (`dreamer`, `ifactor`, `cip`), or the world model alone on random actions (`world_model`).
     Train {
         /// A TOML preset from configs/.
         #[arg(long, value_name = "FILE.toml")]
@@ -35,6 +35,20 @@ enum Command {
         /// Overwrite an existing run directory.
         #[arg(long)]
         force: bool,
+    },
+    /// Evaluate the latest checkpoint of a run: returns as mean ± std, optionally a GIF.
+    Eval {
+        /// A run directory written by `cip train`.
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Write the first episode beside its reconstruction and each block's, as a GIF.
+        #[arg(long, value_name = "OUT.gif")]
+        video: Option<PathBuf>,
+        /// Seed of the evaluation episodes.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
     /// The identifiability probe: held-out R^2 of each latent block for each factor group.
     Probe {
@@ -177,10 +191,10 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train { config, set, logdir, force } => {
             let cfg = Config::load(&config, &set)?;
             let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
-            match cfg.agent.as_str() {
-                "world_model" => ifactor_cip::train::world_model_run::train(&cfg, &mut run)?,
-                other => return Err(Error::config("agent", format!("{other} cannot be trained yet"))),
-            }
+            ifactor_cip::train::pixel_run::train(&cfg, &mut run)?;
+        }
+        Command::Eval { run, episodes, video, seed } => {
+            ifactor_cip::train::evaluate::eval_run(&run, episodes, video.as_deref(), seed)?;
         }
         Command::Probe { run, episodes, max_steps } => {
             ifactor_cip::train::probe_run::probe(&run, episodes, max_steps)?;

@@ -1,5 +1,8 @@
-//! The agents: actor-critic in imagination (pixel mode) and SAC (state mode). So far, the
-//! action distributions and the lambda-returns they learn from.
+//! The agents: actor-critic in imagination (pixel mode) and SAC (state mode).
 
+pub mod actor_critic;
+pub mod config;
+pub mod online;
 pub mod policy;
 pub mod returns;
+pub mod value;

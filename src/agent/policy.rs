@@ -6,6 +6,8 @@
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use super::config::ActorCriticConfig;
+use crate::env::ActionSpace;
 use crate::nn::{log_softmax, softplus, Act, Mlp};
 use crate::train::noise::Noise;
 
@@ -97,6 +99,91 @@ impl OneHotCategorical {
         let entropy = (&probs * &logp)?.sum(D::Minus1)?.neg()?;
         let action = if self.straight_through { (&hard + (&probs - probs.detach())?)? } else { hard };
         Ok(Sample { action, log_prob, log_prob_dims: None, entropy: Some(entropy) })
+    }
+
+    /// The most probable action, one-hot, for evaluation.
+    pub fn mode(&self, s: &Tensor) -> Result<Tensor> {
+        let best = self.net.forward(s)?.argmax(D::Minus1)?;
+        one_hot(&best, self.n)
+    }
+}
+
+/// Rows of indices (B,) as one-hot rows (B, n).
+fn one_hot(idx: &Tensor, n: usize) -> Result<Tensor> {
+    let device = idx.device().clone();
+    let idx = idx.to_vec1::<u32>()?;
+    let mut rows = vec![0f32; idx.len() * n];
+    for (r, &k) in idx.iter().enumerate() {
+        rows[r * n + k as usize] = 1.0;
+    }
+    Tensor::from_vec(rows, (idx.len(), n), &device)
+}
+
+/// The actor of either kind of action space.
+pub enum Actor {
+    Continuous(TanhNormal),
+    Discrete(OneHotCategorical),
+}
+
+impl Actor {
+    /// A tanh-Normal over a box, or a one-hot categorical over `n` discrete actions.
+    pub fn new(vb: VarBuilder, input: usize, cfg: &ActorCriticConfig, action: &ActionSpace) -> Result<Self> {
+        Ok(match action {
+            ActionSpace::Discrete(n) => Actor::Discrete(OneHotCategorical::new(vb, input, &cfg.hidden, *n, cfg.straight_through)?),
+            ActionSpace::Box { low, .. } => Actor::Continuous(TanhNormal::new(vb, input, &cfg.hidden, low.len(), cfg.min_std)?),
+        })
+    }
+
+    pub fn sample(&self, s: &Tensor, noise: &mut Noise) -> Result<Sample> {
+        match self {
+            Actor::Continuous(p) => p.sample(s, noise),
+            Actor::Discrete(p) => p.sample(s, noise),
+        }
+    }
+
+    pub fn mode(&self, s: &Tensor) -> Result<Tensor> {
+        match self {
+            Actor::Continuous(p) => p.mode(s),
+            Actor::Discrete(p) => p.mode(s),
+        }
+    }
+
+    /// Whether the actor learns by backpropagation through the dynamics (tanh-Normal, or
+    /// straight-through categorical) rather than by REINFORCE.
+    pub fn through_dynamics(&self) -> bool {
+        match self {
+            Actor::Continuous(_) => true,
+            Actor::Discrete(p) => p.straight_through,
+        }
+    }
+
+    /// The action to collect with: Gaussian noise of std `amount` on the mode, clipped to
+    /// [-1, 1] (continuous, Dreamer v1), or a policy sample replaced by a uniformly random
+    /// action with probability `amount` (discrete).
+    pub fn explore(&self, s: &Tensor, amount: f64, noise: &mut Noise) -> Result<Tensor> {
+        match self {
+            Actor::Continuous(p) => {
+                let mode = p.mode(s)?;
+                (&mode + (noise.normal(mode.shape(), mode.device())? * amount)?)?.clamp(-1.0, 1.0)
+            }
+            Actor::Discrete(p) => {
+                let sample = p.sample(s, noise)?.action.detach().to_vec2::<f32>()?;
+                let rows: Vec<f32> = sample
+                    .into_iter()
+                    .flat_map(|row| {
+                        use rand::Rng;
+                        if noise.rng.random::<f64>() < amount {
+                            let mut r = vec![0f32; p.n];
+                            r[noise.rng.random_range(0..p.n)] = 1.0;
+                            r
+                        } else {
+                            row
+                        }
+                    })
+                    .collect();
+                Tensor::from_vec(rows, (s.dim(0)?, p.n), s.device())
+            }
+        }
     }
 }
 

@@ -2,5 +2,6 @@
 //! causal action empowerment, and causal discovery (DirectLiNGAM) for the state-vector mode.
 
 pub mod augment;
+pub mod config;
 pub mod empowerment;
 pub mod lingam;

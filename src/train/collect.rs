@@ -16,6 +16,8 @@ pub struct Collector {
     pub env: PyVecEnv,
     /// Current frame of each copy.
     pub obs: Tensor,
+    /// Whether each copy's current frame is the first of an episode.
+    pub first: Vec<bool>,
     returns: Vec<f64>,
     /// Returns of the episodes finished since the last [`Collector::take_returns`].
     finished: Vec<f64>,
@@ -33,7 +35,7 @@ impl Collector {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector { env, obs, returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
+        Ok(Collector { env, obs, first: vec![true; n], returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
     }
 
     /// Step every copy with `actions` (n, A) and record the transitions. An env that raised
@@ -54,6 +56,7 @@ impl Collector {
             };
             replay.add_step(i, &action, out.reward[i], &last, out.terminated[i])?;
             self.returns[i] += out.reward[i] as f64;
+            self.first[i] = done;
             if done {
                 self.finished.push(std::mem::take(&mut self.returns[i]));
                 replay.start_episode(i, &next[i])?;

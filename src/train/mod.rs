@@ -11,4 +11,5 @@ pub mod replay;
 pub mod run_dir;
 pub mod signals;
 pub mod tensorboard;
-pub mod world_model_run;
+pub mod evaluate;
+pub mod pixel_run;

@@ -1,8 +1,10 @@
-//! PNG figures drawn with plotters: the probe's heat map and frame grids.
+//! Figures: the probe's heat map and learning curves (plotters), frame grids (PNG) and
+//! evaluation GIFs.
 
 use std::path::Path;
 use std::sync::OnceLock;
 
+use candle_core::{DType, Tensor};
 use image::{imageops, Rgb, RgbImage};
 use plotters::prelude::*;
 use plotters::style::FontStyle;
@@ -58,6 +60,11 @@ pub fn heatmap(path: &Path, title: &str, rows: &[String], cols: &[String], value
 
 /// A grid of RGB frames (rows of equal-size images), scaled 2x, with a small gap.
 pub fn frame_grid(path: &Path, rows: &[Vec<RgbImage>]) -> Result<()> {
+    grid(rows)?.save(path).map_err(|e| plot_error(path, e))
+}
+
+/// Rows of equal-size frames as one image, each frame scaled 2x, with a 2-pixel gap.
+pub fn grid(rows: &[Vec<RgbImage>]) -> Result<RgbImage> {
     let (w, h) = rows.first().and_then(|r| r.first()).map(|i| i.dimensions()).ok_or_else(|| Error::Msg("frame_grid: no frames".into()))?;
     let (tw, th, gap) = (w * 2, h * 2, 2);
     let cols = rows.iter().map(Vec::len).max().unwrap_or(0) as u32;
@@ -68,7 +75,18 @@ pub fn frame_grid(path: &Path, rows: &[Vec<RgbImage>]) -> Result<()> {
             imageops::replace(&mut grid, &big, (j as u32 * (tw + gap)) as i64, (i as u32 * (th + gap)) as i64);
         }
     }
-    grid.save(path).map_err(|e| plot_error(path, e))
+    Ok(grid)
+}
+
+/// An animated GIF of `frames`, `delay_ms` each, looping.
+pub fn gif(path: &Path, frames: &[RgbImage], delay_ms: u32) -> Result<()> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    use image::{Delay, DynamicImage, Frame};
+    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
+    let mut enc = GifEncoder::new_with_speed(std::io::BufWriter::new(file), 10);
+    enc.set_repeat(Repeat::Infinite).map_err(|e| plot_error(path, e))?;
+    let delay = Delay::from_numer_denom_ms(delay_ms, 1);
+    enc.encode_frames(frames.iter().map(|f| Frame::from_parts(DynamicImage::ImageRgb8(f.clone()).into_rgba8(), 0, 0, delay))).map_err(|e| plot_error(path, e))
 }
 
 /// Small line charts, one per series, on a grid: `series` holds (name, points (x, y)).
@@ -101,4 +119,11 @@ pub fn curves(path: &Path, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) 
         chart.draw_series(LineSeries::new(finite, &BLUE)).map_err(|e| plot_error(path, e))?;
     }
     root.present().map_err(|e| plot_error(path, e))
+}
+
+/// Network frames (N, 3, H, W) in [-0.5, 0.5] as RGB images.
+pub fn to_images(x: &Tensor) -> Result<Vec<RgbImage>> {
+    let u8s = ((x.clamp(-0.5, 0.5)? + 0.5)? * 255.0)?.round()?.to_dtype(DType::U8)?.permute((0, 2, 3, 1))?.contiguous()?;
+    let (n, h, w, _) = u8s.dims4()?;
+    (0..n).map(|i| RgbImage::from_raw(w as u32, h as u32, u8s.get(i)?.flatten_all()?.to_vec1::<u8>()?).ok_or_else(|| Error::Msg("bad frame".into()))).collect()
 }

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use image::RgbImage;
 use rand::SeedableRng;
 use serde_json::json;
@@ -68,12 +68,6 @@ fn collect(env: &mut PyEnv, episodes: usize, max_steps: usize, seed: u64) -> Res
         .collect()
 }
 
-fn to_images(x: &Tensor) -> Result<Vec<RgbImage>> {
-    let u8s = ((x.clamp(-0.5, 0.5)? + 0.5)? * 255.0)?.round()?.to_dtype(DType::U8)?.permute((0, 2, 3, 1))?.contiguous()?;
-    let (n, h, w, _) = u8s.dims4()?;
-    (0..n).map(|i| RgbImage::from_raw(w as u32, h as u32, u8s.get(i)?.flatten_all()?.to_vec1::<u8>()?).ok_or_else(|| Error::Msg("bad frame".into()))).collect()
-}
-
 pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
     let cfg = run_config(run)?;
     let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
@@ -108,9 +102,9 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
         if recon_rows.is_none() && len >= 8 {
             let pick: Vec<u32> = (0..8).map(|i| (i * (len - 1) / 7) as u32).collect();
             let idx = Tensor::new(pick.as_slice(), &Device::Cpu)?;
-            let mut rows = vec![to_images(&x.index_select(&idx, 0)?)?, to_images(&model.reconstruct(&rollout)?.index_select(&idx, 0)?)?];
-            for (_, r) in model.reconstruct_blocks(&rollout)? {
-                rows.push(to_images(&r.index_select(&idx, 0)?)?);
+            let mut rows = vec![plots::to_images(&x.index_select(&idx, 0)?)?, plots::to_images(&model.reconstruct(&rollout.states)?.index_select(&idx, 0)?)?];
+            for (_, r) in model.reconstruct_blocks(&rollout.states)? {
+                rows.push(plots::to_images(&r.index_select(&idx, 0)?)?);
             }
             recon_rows = Some(rows);
         }

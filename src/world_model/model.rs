@@ -120,14 +120,14 @@ impl WorldModel {
         Ok((x, actions, rollout))
     }
 
-    /// The decoder's mean frame for every state of a rollout, time-major (T * B, 3, H, W).
-    pub fn reconstruct(&self, rollout: &Rollout) -> Result<Tensor> {
-        self.decoder.forward(&self.stacked(&rollout.states, &[AR, NR, AN, NN], false)?.expect("ar is on"))
+    /// The decoder's mean frame for every state, stacked in order (T * B, 3, H, W).
+    pub fn reconstruct(&self, states: &[State]) -> Result<Tensor> {
+        self.decoder.forward(&self.stacked(states, &[AR, NR, AN, NN], false)?.expect("ar is on"))
     }
 
-    /// Each block's visualisation decoder on that block's states, time-major.
-    pub fn reconstruct_blocks(&self, rollout: &Rollout) -> Result<Vec<(usize, Tensor)>> {
-        self.vis.iter().zip(&self.rssm.active).map(|(dec, &b)| Ok((b, dec.forward(&self.stacked(&rollout.states, &[b], false)?.expect("active"))?))).collect()
+    /// Each block's visualisation decoder on that block's part of the states, stacked.
+    pub fn reconstruct_blocks(&self, states: &[State]) -> Result<Vec<(usize, Tensor)>> {
+        self.vis.iter().zip(&self.rssm.active).map(|(dec, &b)| Ok((b, dec.forward(&self.stacked(states, &[b], false)?.expect("active"))?))).collect()
     }
 
     /// The model loss and the estimators' fitting loss for one batch, with every term in

@@ -66,6 +66,16 @@ pub struct State {
 }
 
 impl State {
+    /// The rows of several states stacked, in order: (sum of rows, .) per block.
+    pub fn cat(states: &[State]) -> Result<State> {
+        let blocks = states[0].h.len();
+        let join = |pick: &dyn Fn(&State) -> &Tensor| Tensor::cat(&states.iter().map(pick).collect::<Vec<_>>(), 0);
+        Ok(State {
+            h: (0..blocks).map(|j| join(&|s: &State| &s.h[j])).collect::<Result<_>>()?,
+            z: (0..blocks).map(|j| join(&|s: &State| &s.z[j])).collect::<Result<_>>()?,
+        })
+    }
+
     pub fn detach(&self) -> State {
         State { h: self.h.iter().map(Tensor::detach).collect(), z: self.z.iter().map(Tensor::detach).collect() }
     }

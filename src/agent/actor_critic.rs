@@ -1,0 +1,297 @@
+//! Actor-critic in imagination (DESIGN 5.1; Dreamer v1, Denoised MDP), with the CIP layer of
+//! `agent = "cip"` (CIP Sec. 4, Eq. 5-9).
+//!
+//! One update:
+//! 1. Start states: every posterior state of the batch, detached. For `cip`, a fraction
+//!    `cip.aug_ratio` of them takes the `an` and `nn` blocks of another start state
+//!    (counterfactual augmentation, Eq. 5).
+//! 2. Roll out H steps under the priors of all four blocks, actions from the actor.
+//!    Rewards and continuation come from the heads on s^r of the next state; for `cip` the
+//!    reward is r_t + alpha E_t with E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t)
+//!    (Eq. 8-9).
+//! 3. lambda-returns bootstrap from the slow value target; each step is weighted by the
+//!    predicted chance that the episode is still running.
+//! 4. The actor maximises the returns: by backpropagation through the dynamics
+//!    (tanh-Normal, or straight-through), or by REINFORCE with the value as baseline. Both
+//!    add an entropy bonus. The value regresses on the returns.
+//! 5. `cip`: the inverse model q is fitted by maximum likelihood on real posterior
+//!    transitions, with the same swap applied to s_t and s_t+1 of a transition.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Module, Tensor};
+
+use super::config::ActorCriticConfig;
+use super::policy::{Actor, Sample};
+use super::returns::lambda_returns;
+use super::value::Value;
+use crate::cip::augment::{partners, swap_blocks, SWAPPED};
+use crate::cip::config::{CipConfig, InverseInput};
+use crate::cip::empowerment::{empowered_reward, empowerment, InverseDynamics};
+use crate::env::ActionSpace;
+use crate::error::Result;
+use crate::train::noise::Noise;
+use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
+use crate::train::params::Params;
+use crate::world_model::config::{AN, AR, NN, NR};
+use crate::world_model::mi::Target;
+use crate::world_model::model::WorldModel;
+use crate::world_model::rssm::{Rollout, Rssm, State, REWARD_RELEVANT};
+
+const ALL: &[usize] = &[AR, NR, AN, NN];
+
+/// The pixel agents (DESIGN 5.1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PixelAgent {
+    /// One latent block; the actor and value read it.
+    Dreamer,
+    /// The actor and value read s^r; no CIP layer.
+    Ifactor,
+    /// The actor and value read the full state (s^r with `cip.mask_instead`), with the CIP layer.
+    Cip,
+}
+
+impl PixelAgent {
+    pub fn parse(name: &str) -> Option<Self> {
+        match name {
+            "dreamer" => Some(PixelAgent::Dreamer),
+            "ifactor" => Some(PixelAgent::Ifactor),
+            "cip" => Some(PixelAgent::Cip),
+            _ => None,
+        }
+    }
+}
+
+/// An imagined rollout from a batch of start states.
+pub struct Imagined {
+    /// s_0 .. s_H.
+    pub states: Vec<State>,
+    /// The actor's features of s_0 .. s_H.
+    pub features: Vec<Tensor>,
+    /// a_t ~ pi(. | s_t) for t < H, with log-probabilities and entropies.
+    pub samples: Vec<Sample>,
+    /// Predicted reward and continuation probability of each step t -> t+1.
+    pub rewards: Vec<Tensor>,
+    pub cont: Vec<Tensor>,
+}
+
+pub struct ActorCritic {
+    pub cfg: ActorCriticConfig,
+    /// The CIP layer's settings, for `cip` only.
+    pub cip: Option<CipConfig>,
+    /// Blocks the actor and value read.
+    pub reads: Vec<usize>,
+    pub actor: Actor,
+    pub value: Value,
+    /// q(a_t | s_t, s_t+1) and the blocks it reads (`cip` only).
+    pub inverse: Option<(InverseDynamics, Vec<usize>)>,
+    pub actor_params: Params,
+    pub inverse_params: Params,
+    pub actor_opt: Adam,
+    pub value_opt: Adam,
+    pub inverse_opt: Option<Adam>,
+    /// Updates done, for the slow target's schedule.
+    pub updates: u64,
+}
+
+fn mean_of(steps: &[Tensor]) -> Result<Tensor> {
+    Ok(Tensor::stack(steps, 0)?.mean_all()?)
+}
+
+impl ActorCritic {
+    pub fn new(agent: PixelAgent, cfg: &ActorCriticConfig, cip: &CipConfig, rssm: &Rssm, action: &ActionSpace, seed: u64, device: &Device) -> Result<Self> {
+        let full_state = agent == PixelAgent::Dreamer || (agent == PixelAgent::Cip && !cip.mask_instead);
+        let reads: Vec<usize> = if full_state { ALL.to_vec() } else { REWARD_RELEVANT.to_vec() };
+        let input = rssm.feature_dim(&reads);
+        let actor_params = Params::new(seed ^ 0xac70);
+        let actor = Actor::new(actor_params.builder(device).pp("actor"), input, cfg, action)?;
+        let value = Value::new(seed ^ 0xca1e, input, &cfg.hidden, device)?;
+        let adam = |lr| AdamConfig { lr, eps: cfg.adam_eps, ..Default::default() };
+        let actor_opt = Adam::new(actor_params.vars(), adam(cfg.actor_lr))?;
+        let value_opt = Adam::new(value.params.vars(), adam(cfg.value_lr))?;
+        let inverse_params = Params::new(seed ^ 0x1e5e);
+        let (cip, inverse, inverse_opt) = if agent == PixelAgent::Cip {
+            let inverse = if cip.empowerment {
+                let blocks = match cip.inverse_input {
+                    InverseInput::Ar => vec![AR],
+                    InverseInput::All => ALL.to_vec(),
+                };
+                let target = if action.is_discrete() { Target::Categorical(action.dim()) } else { Target::Gaussian(action.dim()) };
+                let q = InverseDynamics::new(inverse_params.builder(device).pp("inverse"), rssm.feature_dim(&blocks), target, &cip.inverse_hidden)?;
+                Some((q, blocks))
+            } else {
+                None
+            };
+            let opt = if inverse.is_some() { Some(Adam::new(inverse_params.vars(), adam(cip.inverse_lr))?) } else { None };
+            (Some(cip.clone()), inverse, opt)
+        } else {
+            (None, None, None)
+        };
+        Ok(ActorCritic { cfg: cfg.clone(), cip, reads, actor, value, inverse, actor_params, inverse_params, actor_opt, value_opt, inverse_opt, updates: 0 })
+    }
+
+    /// The features the actor and value read.
+    pub fn feature(&self, rssm: &Rssm, state: &State) -> Result<Tensor> {
+        Ok(rssm.feature(state, &self.reads)?.expect("ar is always on"))
+    }
+
+    /// Counterfactual augmentation is on (CIP Sec. 4.1).
+    fn augments(&self) -> bool {
+        self.cip.as_ref().is_some_and(|c| c.augment && c.aug_ratio > 0.0)
+    }
+
+    /// Roll out `horizon` steps from `start` under the priors, with actions from the actor.
+    /// REINFORCE actors see detached features and feed detached actions to the dynamics.
+    pub fn imagine(&self, wm: &WorldModel, start: &State, horizon: usize, noise: &mut Noise) -> Result<Imagined> {
+        let rssm = &wm.rssm;
+        let through = self.actor.through_dynamics();
+        let mut out = Imagined { states: vec![start.clone()], features: Vec::new(), samples: Vec::new(), rewards: Vec::new(), cont: Vec::new() };
+        for _ in 0..horizon {
+            let state = out.states.last().expect("start state");
+            let feature = self.feature(rssm, state)?;
+            let sample = self.actor.sample(&if through { feature.clone() } else { feature.detach() }, noise)?;
+            let action = if through { sample.action.clone() } else { sample.action.detach() };
+            let next = rssm.imagine(state, &action, noise)?;
+            let sr = rssm.feature(&next, REWARD_RELEVANT)?.expect("ar is always on");
+            out.rewards.push(wm.reward.forward(&sr)?.squeeze(1)?);
+            out.cont.push(match &wm.cont {
+                Some(head) => crate::nn::sigmoid(&head.forward(&sr)?.squeeze(1)?)?,
+                None => out.rewards[0].ones_like()?,
+            });
+            out.features.push(feature);
+            out.samples.push(sample);
+            out.states.push(next);
+        }
+        let last = self.feature(rssm, out.states.last().expect("start state"))?;
+        out.features.push(last);
+        Ok(out)
+    }
+
+    /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along an imagined rollout (Eq. 8).
+    fn empowerment(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<Vec<Tensor>>> {
+        let Some((q, blocks)) = &self.inverse else { return Ok(None) };
+        let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature(s, blocks)?.expect("ar is always on")) };
+        (0..traj.samples.len())
+            .map(|t| {
+                let log_q = q.log_prob(&f(&traj.states[t])?, &f(&traj.states[t + 1])?, &traj.samples[t].action)?;
+                Ok(empowerment(&log_q, &traj.samples[t].log_prob)?)
+            })
+            .collect::<Result<Vec<_>>>()
+            .map(Some)
+    }
+
+    /// The inverse model's maximum-likelihood loss on the real transitions of a posterior
+    /// rollout (rows of `prev_actions[t]` are the actions that led to frame t), with rows
+    /// taking the swapped blocks of `partner` (one per sequence, the same at every step).
+    fn inverse_loss(&self, rssm: &Rssm, posterior: &Rollout, prev_actions: &[Tensor], partner: Option<&[u32]>) -> Result<Option<Tensor>> {
+        let Some((q, blocks)) = &self.inverse else { return Ok(None) };
+        let t_len = posterior.states.len();
+        if t_len < 2 {
+            return Ok(None);
+        }
+        let view = |s: &State| -> Result<Tensor> {
+            let s = match partner {
+                Some(p) => swap_blocks(rssm, s, p, SWAPPED)?,
+                None => s.clone(),
+            };
+            Ok(rssm.feature(&s, blocks)?.expect("ar is always on").detach())
+        };
+        let now: Vec<Tensor> = posterior.states[..t_len - 1].iter().map(&view).collect::<Result<_>>()?;
+        let next: Vec<Tensor> = posterior.states[1..].iter().map(&view).collect::<Result<_>>()?;
+        let actions = Tensor::cat(&prev_actions[1..], 0)?;
+        Ok(Some(q.loss(&Tensor::cat(&now, 0)?, &Tensor::cat(&next, 0)?, &actions)?))
+    }
+
+    /// One actor, value (and inverse model) update from the posterior rollout of a
+    /// world-model batch. Returns the metrics; non-finite losses skip the update.
+    /// `prev_actions` (B, T, A) are the batch's actions that led to each frame.
+    pub fn update(&mut self, wm: &WorldModel, posterior: &Rollout, prev_actions: &Tensor, noise: &mut Noise) -> Result<BTreeMap<String, f32>> {
+        let rssm = &wm.rssm;
+        let prev_actions: Vec<Tensor> = (0..prev_actions.dim(1)?).map(|t| prev_actions.narrow(1, t, 1)?.squeeze(1)).collect::<candle_core::Result<_>>()?;
+        let mut m = BTreeMap::new();
+        let mut start = State::cat(&posterior.states)?.detach();
+        let sequences = posterior.states[0].h[0].dim(0)?;
+        let seq_partner = if self.augments() {
+            let ratio = self.cip.as_ref().map_or(0.0, |c| c.aug_ratio);
+            let rows = start.h[0].dim(0)?;
+            start = swap_blocks(rssm, &start, &partners(rows, ratio, &mut noise.rng), SWAPPED)?;
+            Some(partners(sequences, ratio, &mut noise.rng))
+        } else {
+            None
+        };
+
+        let traj = self.imagine(wm, &start, self.cfg.horizon, noise)?;
+        let h = traj.samples.len();
+        let mut rewards = traj.rewards.clone();
+        m.insert("imag_reward".into(), mean_of(&rewards)?.to_scalar()?);
+        if let Some(emp) = self.empowerment(rssm, &traj)? {
+            let alpha = self.cip.as_ref().map_or(0.0, |c| c.alpha);
+            m.insert("empowerment".into(), mean_of(&emp)?.to_scalar()?);
+            rewards = rewards.iter().zip(&emp).map(|(r, e)| empowered_reward(r, e, alpha)).collect::<candle_core::Result<_>>()?;
+        }
+        let targets: Vec<Tensor> = traj.features.iter().map(|f| self.value.slow(f)).collect::<candle_core::Result<_>>()?;
+        let returns = lambda_returns(&rewards, &traj.cont, &targets, self.cfg.gamma, self.cfg.lambda)?;
+        // w_t = prod_{k < t} c_k: the chance that step t is still inside the episode.
+        let mut weights = vec![traj.cont[0].ones_like()?];
+        for t in 1..h {
+            weights.push((&weights[t - 1] * traj.cont[t - 1].detach())?);
+        }
+        let w = Tensor::stack(&weights, 0)?;
+        let ret = Tensor::stack(&returns, 0)?;
+        let log_pi = Tensor::stack(&traj.samples.iter().map(|s| s.log_prob.clone()).collect::<Vec<_>>(), 0)?;
+        let entropy = match traj.samples[0].entropy {
+            Some(_) => Tensor::stack(&traj.samples.iter().map(|s| s.entropy.clone().expect("categorical")).collect::<Vec<_>>(), 0)?,
+            None => log_pi.neg()?,
+        };
+        let actor_loss = if self.actor.through_dynamics() {
+            ((&ret * &w)?.mean_all()? + ((&entropy * &w)?.mean_all()? * self.cfg.entropy)?)?.neg()?
+        } else {
+            let baseline = Tensor::stack(&traj.features[..h].iter().map(|f| self.value.online(&f.detach())).collect::<candle_core::Result<Vec<_>>>()?, 0)?;
+            let advantage = (&ret - baseline)?.detach();
+            let score = ((&log_pi * &advantage)? + (&entropy * self.cfg.entropy)?)?;
+            (score * &w)?.mean_all()?.neg()?
+        };
+        let predicted = Tensor::stack(&traj.features[..h].iter().map(|f| self.value.online(&f.detach())).collect::<candle_core::Result<Vec<_>>>()?, 0)?;
+        let value_loss = (((predicted - ret.detach())?.sqr()? * &w)?.mean_all()? * 0.5)?;
+        let inverse_loss = self.inverse_loss(rssm, posterior, &prev_actions, seq_partner.as_deref())?;
+
+        let (a, v) = (actor_loss.to_scalar::<f32>()?, value_loss.to_scalar::<f32>()?);
+        m.insert("actor_loss".into(), a);
+        m.insert("value_loss".into(), v);
+        m.insert("imag_return".into(), returns[0].mean_all()?.to_scalar()?);
+        m.insert("actor_entropy".into(), entropy.mean_all()?.to_scalar()?);
+        if !a.is_finite() || !v.is_finite() {
+            m.insert("actor_skipped".into(), 1.0);
+            return Ok(m);
+        }
+        let mut grads = actor_loss.backward()?;
+        let vars: Vec<_> = self.actor_opt.vars().cloned().collect();
+        m.insert("actor_grad_norm".into(), clip_grad_norm(&mut grads, &vars, self.cfg.grad_clip)? as f32);
+        self.actor_opt.step(&grads)?;
+        let mut grads = value_loss.backward()?;
+        let vars: Vec<_> = self.value_opt.vars().cloned().collect();
+        m.insert("value_grad_norm".into(), clip_grad_norm(&mut grads, &vars, self.cfg.grad_clip)? as f32);
+        self.value_opt.step(&grads)?;
+        if let (Some(loss), Some(opt)) = (inverse_loss, self.inverse_opt.as_mut()) {
+            let l = loss.to_scalar::<f32>()?;
+            m.insert("inverse_loss".into(), l);
+            if l.is_finite() {
+                opt.step(&loss.backward()?)?;
+            }
+        }
+        self.updates += 1;
+        if self.updates % self.cfg.target_every as u64 == 0 {
+            self.value.move_target(self.cfg.target_fraction)?;
+        }
+        Ok(m)
+    }
+
+    /// The action for each row of `state`: the mode (`explore` = None) or an exploring one.
+    pub fn act(&self, rssm: &Rssm, state: &State, explore: Option<(f64, &mut Noise)>) -> Result<Tensor> {
+        let f = self.feature(rssm, state)?;
+        Ok(match explore {
+            None => self.actor.mode(&f)?,
+            Some((amount, noise)) => self.actor.explore(&f, amount, noise)?,
+        })
+    }
+}

@@ -1,0 +1,83 @@
+//! Actor-critic settings (DESIGN 3.5, 5.1). Every field is a config key under `[actor_critic]`.
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ActorCriticConfig {
+    /// Imagination horizon H.
+    pub horizon: usize,
+    pub gamma: f64,
+    /// lambda of the lambda-returns.
+    pub lambda: f64,
+    /// Hidden layers of the actor and of the value.
+    pub hidden: Vec<usize>,
+    pub actor_lr: f64,
+    pub value_lr: f64,
+    pub adam_eps: f64,
+    pub grad_clip: f64,
+    /// Weight of the entropy bonus (of -log pi for tanh-Normal actors).
+    pub entropy: f64,
+    /// Minimum std of the tanh-Normal actor.
+    pub min_std: f64,
+    /// Discrete actors: straight-through gradients through the dynamics instead of REINFORCE.
+    pub straight_through: bool,
+    /// Updates between two moves of the slow value target, and the fraction moved (1: copy).
+    pub target_every: usize,
+    pub target_fraction: f64,
+    /// Exploration while collecting: Gaussian noise of this std on the actor's mode
+    /// (continuous), or the chance of a uniformly random action (discrete, on top of
+    /// sampling from the policy).
+    pub explore: f64,
+}
+
+impl Default for ActorCriticConfig {
+    /// Dreamer v1 / Denoised MDP scale (DESIGN 3.5), the slow target as in Dreamer v2.
+    fn default() -> Self {
+        ActorCriticConfig {
+            horizon: 15,
+            gamma: 0.99,
+            lambda: 0.95,
+            hidden: vec![400, 400, 400],
+            actor_lr: 8e-5,
+            value_lr: 8e-5,
+            adam_eps: 1e-5,
+            grad_clip: 100.0,
+            entropy: 1e-3,
+            min_std: 1e-4,
+            straight_through: false,
+            target_every: 100,
+            target_fraction: 1.0,
+            explore: 0.3,
+        }
+    }
+}
+
+impl ActorCriticConfig {
+    /// Range checks; the message names the key.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let bad = |k: &str, m: &str| Err((format!("actor_critic.{k}"), m.to_string()));
+        if self.horizon == 0 {
+            return bad("horizon", "must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&self.gamma) {
+            return bad("gamma", "must be in [0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.lambda) {
+            return bad("lambda", "must be in [0, 1]");
+        }
+        if self.target_every == 0 {
+            return bad("target_every", "must be at least 1");
+        }
+        if !(0.0..=1.0).contains(&self.target_fraction) || self.target_fraction == 0.0 {
+            return bad("target_fraction", "must be in (0, 1]");
+        }
+        if self.actor_lr <= 0.0 || self.value_lr <= 0.0 {
+            return bad(if self.actor_lr <= 0.0 { "actor_lr" } else { "value_lr" }, "must be positive");
+        }
+        if self.explore < 0.0 {
+            return bad("explore", "must be >= 0");
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,45 @@
+//! Acting in the real environment: the posterior filter q(z_t | h_t, e_t) run online over
+//! the incoming frames, one row per env copy. A row that starts an episode restarts from
+//! the zero state with a zero previous action, as the sequences of training do.
+
+use candle_core::{Device, Module, Result, Tensor};
+
+use crate::encoder::pixel::preprocess;
+use crate::train::noise::Noise;
+use crate::world_model::model::WorldModel;
+use crate::world_model::rssm::State;
+
+pub struct OnlineFilter {
+    pub state: State,
+    prev_action: Tensor,
+}
+
+impl OnlineFilter {
+    pub fn new(wm: &WorldModel, copies: usize, device: &Device) -> Result<Self> {
+        let state = wm.rssm.initial(copies, device)?;
+        let prev_action = Tensor::zeros((copies, wm.rssm.action_dim()), candle_core::DType::F32, device)?;
+        Ok(OnlineFilter { state, prev_action })
+    }
+
+    /// Take in frames (n, H, W, C) uint8; rows where `first` is set begin a new episode.
+    /// The posterior is sampled, or its mean taken (`sample` false, for evaluation).
+    pub fn observe(&mut self, wm: &WorldModel, frames: &Tensor, first: &[bool], sample: bool, noise: &mut Noise) -> Result<&State> {
+        let device = frames.device();
+        let keep: Vec<f32> = first.iter().map(|&f| if f { 0.0 } else { 1.0 }).collect();
+        let keep = Tensor::from_vec(keep, (first.len(), 1), device)?;
+        let reset = |t: &Tensor| t.broadcast_mul(&keep);
+        let prev = State { h: self.state.h.iter().map(reset).collect::<Result<_>>()?, z: self.state.z.iter().map(reset).collect::<Result<_>>()? };
+        let action = reset(&self.prev_action)?;
+        let embed = wm.encoder.forward(&preprocess(frames)?)?;
+        let (h, _) = wm.rssm.prior(&prev, &action)?;
+        let posts = wm.rssm.posterior(&h, &embed)?;
+        let z = posts.iter().map(|d| if sample { d.sample(noise) } else { Ok(d.mean.clone()) }).collect::<Result<_>>()?;
+        self.state = State { h, z }.detach();
+        Ok(&self.state)
+    }
+
+    /// The actions just sent to the envs, which lead to the next frames.
+    pub fn record_action(&mut self, action: &Tensor) {
+        self.prev_action = action.detach();
+    }
+}

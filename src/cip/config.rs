@@ -1,0 +1,62 @@
+//! CIP settings for pixel mode (DESIGN 5.1): keys under `[cip]`.
+
+use serde::{Deserialize, Serialize};
+
+/// The latent blocks the inverse dynamics model reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InverseInput {
+    /// The controllable, reward-relevant block (the default).
+    Ar,
+    /// Every block.
+    All,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CipConfig {
+    /// Counterfactual augmentation (CIP Sec. 4.1); `false` is the "w/o Aug" ablation.
+    pub augment: bool,
+    /// Fraction of imagination start states (and real transitions) that are counterfactual.
+    pub aug_ratio: f64,
+    /// Causal action empowerment (CIP Sec. 4.2); `false` is the "w/o Emp" ablation.
+    pub empowerment: bool,
+    /// alpha of the empowered reward r + alpha E (Eq. 9).
+    pub alpha: f64,
+    /// The actor and value read s^r only ("w/i Cs" in the CIP appendix).
+    pub mask_instead: bool,
+    /// What the inverse dynamics model q(a_t | s_t, s_t+1) reads.
+    pub inverse_input: InverseInput,
+    pub inverse_hidden: Vec<usize>,
+    pub inverse_lr: f64,
+}
+
+impl Default for CipConfig {
+    fn default() -> Self {
+        CipConfig {
+            augment: true,
+            aug_ratio: 0.5,
+            empowerment: true,
+            alpha: 0.2,
+            mask_instead: false,
+            inverse_input: InverseInput::Ar,
+            inverse_hidden: vec![256, 256],
+            inverse_lr: 3e-4,
+        }
+    }
+}
+
+impl CipConfig {
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        if !(0.0..=1.0).contains(&self.aug_ratio) {
+            return Err(("cip.aug_ratio".into(), format!("must be in [0, 1], got {}", self.aug_ratio)));
+        }
+        if self.alpha < 0.0 {
+            return Err(("cip.alpha".into(), format!("must be >= 0, got {}", self.alpha)));
+        }
+        if self.inverse_lr <= 0.0 {
+            return Err(("cip.inverse_lr".into(), "must be positive".into()));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,155 @@
+//! Evaluation (DESIGN 5.1, 7): whole episodes on env copies of their own, acting with the
+//! actor's mode on the posterior mean, or uniformly at random for the baseline. The first
+//! episode can be recorded and written as a GIF of the frames beside the reconstruction
+//! and each block's reconstruction.
+
+use std::path::Path;
+
+use candle_core::{Device, Tensor};
+use image::RgbImage;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::agent::actor_critic::ActorCritic;
+use crate::agent::online::OnlineFilter;
+use crate::env::python::PyVecEnv;
+use crate::env::{random_action, VecEnv};
+use crate::error::Result;
+use crate::train::noise::Noise;
+use crate::train::plots;
+use crate::world_model::model::WorldModel;
+use crate::world_model::rssm::State;
+
+/// What acts during an evaluation.
+pub enum Policy<'a> {
+    Random,
+    Agent { wm: &'a WorldModel, ac: &'a ActorCritic },
+}
+
+/// Copy 0's first episode: the frames and the posterior state after each.
+pub struct Recording {
+    pub frames: Vec<Tensor>,
+    pub states: Vec<State>,
+    done: bool,
+}
+
+pub struct Evaluation {
+    pub returns: Vec<f64>,
+    pub recording: Option<Recording>,
+}
+
+impl Evaluation {
+    pub fn mean_std(&self) -> (f64, f64) {
+        let n = self.returns.len().max(1) as f64;
+        let mean = self.returns.iter().sum::<f64>() / n;
+        (mean, (self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt())
+    }
+}
+
+/// Play `episodes` episodes, copy i of `env` playing episodes i, i + n, ...; every copy is
+/// reset with `seed + i` first, so repeated evaluations see the same starts.
+pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64, record: bool) -> Result<Evaluation> {
+    let n = env.num_envs();
+    let spec = env.spec().clone();
+    let device = Device::Cpu;
+    let (mut obs, _) = env.reset(Some(seed))?;
+    let mut quota: Vec<usize> = (0..n).map(|i| episodes / n + usize::from(i < episodes % n)).collect();
+    let mut running = vec![0f64; n];
+    let mut first = vec![true; n];
+    let mut returns = Vec::with_capacity(episodes);
+    let mut recording = record.then(|| Recording { frames: Vec::new(), states: Vec::new(), done: false });
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut noise = Noise::new(seed);
+    let mut filter = match policy {
+        Policy::Agent { wm, .. } => Some(OnlineFilter::new(wm, n, &device)?),
+        Policy::Random => None,
+    };
+    while quota.iter().any(|&q| q > 0) {
+        let actions = match (policy, filter.as_mut()) {
+            (Policy::Agent { wm, ac }, Some(f)) => {
+                let state = f.observe(wm, &obs, &first, false, &mut noise)?;
+                if let Some(rec) = recording.as_mut().filter(|r| !r.done) {
+                    rec.frames.push(obs.get(0)?);
+                    rec.states.push(State { h: state.h.iter().map(|t| t.narrow(0, 0, 1)).collect::<candle_core::Result<_>>()?, z: state.z.iter().map(|t| t.narrow(0, 0, 1)).collect::<candle_core::Result<_>>()? });
+                }
+                let a = ac.act(&wm.rssm, state, None)?;
+                f.record_action(&a);
+                a
+            }
+            _ => {
+                if let Some(rec) = recording.as_mut().filter(|r| !r.done) {
+                    rec.frames.push(obs.get(0)?);
+                }
+                let rows: Vec<f32> = (0..n).flat_map(|_| random_action(&spec.action, &mut rng)).collect();
+                Tensor::from_vec(rows, (n, spec.action.dim()), &device)?
+            }
+        };
+        let out = env.step(&actions)?;
+        for i in 0..n {
+            first[i] = out.terminated[i] || out.truncated[i];
+            if quota[i] == 0 {
+                continue;
+            }
+            running[i] += out.reward[i] as f64;
+            if first[i] {
+                returns.push(std::mem::take(&mut running[i]));
+                quota[i] -= 1;
+                if let (0, Some(rec)) = (i, recording.as_mut()) {
+                    rec.done = true;
+                }
+            }
+        }
+        obs = out.obs;
+    }
+    Ok(Evaluation { returns, recording })
+}
+
+impl Recording {
+    /// A GIF: per step, the frame, the reconstruction, and each block's reconstruction.
+    pub fn write_gif(&self, wm: Option<&WorldModel>, path: &Path) -> Result<()> {
+        let real: Vec<RgbImage> = self.frames.iter().map(|f| frame_image(f)).collect::<Result<_>>()?;
+        let mut rows: Vec<Vec<RgbImage>> = vec![real];
+        if let (Some(wm), false) = (wm, self.states.is_empty()) {
+            let states = &self.states[..self.states.len().min(self.frames.len())];
+            rows.push(plots::to_images(&wm.reconstruct(states)?)?);
+            for (_, r) in wm.reconstruct_blocks(states)? {
+                rows.push(plots::to_images(&r)?);
+            }
+        }
+        let steps = rows.iter().map(Vec::len).min().unwrap_or(0);
+        let frames: Vec<RgbImage> = (0..steps).map(|t| plots::grid(&[rows.iter().map(|r| r[t].clone()).collect()])).collect::<Result<_>>()?;
+        plots::gif(path, &frames, 50)
+    }
+}
+
+fn frame_image(frame: &Tensor) -> Result<RgbImage> {
+    let (h, w, _) = frame.dims3()?;
+    RgbImage::from_raw(w as u32, h as u32, frame.flatten_all()?.to_vec1::<u8>()?).ok_or_else(|| crate::Error::Msg("bad frame".into()))
+}
+
+/// `cip eval --run DIR`: the latest checkpoint's agent on `episodes` fresh episodes (env
+/// seeds from `seed`), printed as mean ± std; with `video`, a GIF of the first episode.
+pub fn eval_run(run: &Path, episodes: usize, video: Option<&Path>, seed: u64) -> Result<Evaluation> {
+    let cfg = crate::train::probe_run::run_config(run)?;
+    if crate::agent::actor_critic::PixelAgent::parse(&cfg.agent).is_none() {
+        return Err(crate::Error::Msg(format!("{}: agent {:?} has no policy to evaluate (it trains the world model alone); try `cip probe --run`", run.display(), cfg.agent)));
+    }
+    if episodes == 0 {
+        return Err(crate::Error::config("--episodes", "must be at least 1"));
+    }
+    let mut env = PyVecEnv::new(&cfg.env.task, episodes.min(cfg.env.num_envs.max(1)), &cfg.env_options()?)?;
+    let spec = env.spec().clone();
+    let learner = crate::train::pixel_run::PixelLearner::new(&cfg, &spec, cfg.seed, &Device::Cpu)?;
+    let dir = crate::train::checkpoint::latest(run)?;
+    learner.restore_weights(&dir)?;
+    let ac = learner.ac.as_ref().expect("a pixel agent has an actor");
+    let policy = Policy::Agent { wm: &learner.wm.model, ac };
+    let e = evaluate(&mut env, &policy, episodes, 10_000_000 + seed, video.is_some())?;
+    let (mean, std) = e.mean_std();
+    println!("{}: {} over {episodes} episodes: return {mean:.1} ± {std:.1}", dir.display(), spec.task);
+    if let (Some(path), Some(rec)) = (video, &e.recording) {
+        rec.write_gif(Some(&learner.wm.model), path)?;
+        println!("wrote {} ({} frames: the episode, its reconstruction, then each block's)", path.display(), rec.frames.len());
+    }
+    Ok(e)
+}
