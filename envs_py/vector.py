@@ -9,9 +9,12 @@ Episodes reset automatically: when copy i ends, the observation returned for it 
 of its next episode, and ``infos[i]`` carries ``final_obs`` and ``final_factors`` of the
 episode that ended, plus ``reset_factors`` of the new one.
 
-Seeding: ``reset(seed=s)`` seeds copy i with ``s + i``, so n workers give the trajectories of
-n single environments seeded s, s+1, ... A worker that dies is reported with its exit code
-(``WorkerDied``), and never waited on forever.
+Seeding: ``reset(seed=s)`` seeds copy i with ``s + i``, so n workers start as n single
+environments seeded s, s+1, ... Every later episode k of copy i (automatic resets and fault
+rebuilds alike) is reset with ``episode_seed(s + i, k)``, so an episode is a function of its
+seed and its actions alone. ``restore(i, seed, episode, actions)`` uses that to put copy i
+back mid-episode (a resumed run does this). A worker that dies is reported with its exit
+code (``WorkerDied``), and never waited on forever.
 
 Faults: an exception inside ``env.step`` (MuJoCo's PhysicsError, say; not ValueError or
 TypeError, which mean a bad action) ends that episode
@@ -49,6 +52,11 @@ def _space_spec(space) -> dict:
             "high": np.asarray(space.high).tolist()}
 
 
+def episode_seed(seed: Optional[int], episode: int) -> Optional[int]:
+    """The reset seed of episode ``episode`` of a copy first reset with ``seed``."""
+    return None if seed is None else seed + 1_000_003 * episode
+
+
 def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     import signal
 
@@ -70,7 +78,7 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    seed, episode, last_obs, faults = None, 0, None, 0
+    seed, episode, last_obs = None, 0, None
     while True:
         try:
             cmd, arg = conn.recv()
@@ -82,21 +90,29 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
                 obs, info = env.reset(seed=arg)
                 slots[index] = last_obs = obs
                 conn.send(("ok", info))
+            elif cmd == "restore":
+                seed, episode, actions = arg
+                obs, info = env.reset(seed=episode_seed(seed, episode))
+                for a in actions:
+                    obs, _, terminated, truncated, info = env.step(a)
+                    if terminated or truncated:
+                        raise RuntimeError(f"restore: the episode ended before its {len(actions)} recorded actions ran out")
+                slots[index] = last_obs = obs
+                conn.send(("ok", info))
             elif cmd == "step":
                 try:
                     obs, reward, terminated, truncated, info = env.step(arg)
                 except (ValueError, TypeError):
                     raise  # a bad action is the caller's bug, not an env fault
                 except Exception:
-                    faults += 1
                     message = f"{name} (worker {index}, reset seed {seed}, episode {episode} since): {traceback.format_exc()}"
                     try:
                         env.close()
                     except Exception:
                         pass
                     env = make(name, **kwargs)
-                    new_obs, reset_info = env.reset(seed=None if seed is None else seed + 1_000_003 * faults)
                     episode += 1
+                    new_obs, reset_info = env.reset(seed=episode_seed(seed, episode))
                     info = {"env_error": message, "final_obs": np.asarray(last_obs).copy(),
                             "final_factors": None, "factors": reset_info.get("factors"),
                             "reset_factors": reset_info.get("factors")}
@@ -106,7 +122,7 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
                 if terminated or truncated:
                     episode += 1
                     info = dict(info, final_obs=np.asarray(obs).copy(), final_factors=info.get("factors"))
-                    obs, reset_info = env.reset()
+                    obs, reset_info = env.reset(seed=episode_seed(seed, episode))
                     info["reset_factors"] = reset_info.get("factors")
                     info["factors"] = reset_info.get("factors")
                 slots[index] = last_obs = obs
@@ -208,6 +224,14 @@ class VectorEnv:
             self._send(i, ("reset", s))
         infos = self._gather()
         return self._obs(), infos
+
+    def restore(self, i: int, seed: int, episode: int, actions) -> np.ndarray:
+        """Put copy i back at the end of ``actions`` in its episode ``episode`` (first reset
+        with ``seed``): reset with that episode's seed and replay the actions. Returns the
+        frame there; later episodes continue the seed sequence."""
+        self._send(i, ("restore", (int(seed), int(episode), [np.asarray(a) for a in actions])))
+        self._recv(i)
+        return np.array(self.slots[i])
 
     def step_async(self, actions) -> None:
         actions = np.asarray(actions)

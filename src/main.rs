@@ -24,17 +24,20 @@ enum Command {
     /// Train a pixel agent (`dreamer`, `ifactor`, `cip`), or the world model alone on random actions (`world_model`).
     Train {
         /// A TOML preset from configs/.
-        #[arg(long, value_name = "FILE.toml")]
-        config: PathBuf,
+        #[arg(long, value_name = "FILE.toml", required_unless_present = "resume", conflicts_with = "resume")]
+        config: Option<PathBuf>,
         /// Override a config key, e.g. --set train.batch=16 (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
+        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
         set: Vec<String>,
         /// The run directory (default runs/<preset>-<task>-<timestamp>).
-        #[arg(long)]
+        #[arg(long, required_if_eq("resume", "true"))]
         logdir: Option<PathBuf>,
         /// Overwrite an existing run directory.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "resume")]
         force: bool,
+        /// Continue the run in --logdir from its latest checkpoint, with its own config.
+        #[arg(long)]
+        resume: bool,
     },
     /// Evaluate the latest checkpoint of a run: returns as mean ± std, optionally a GIF.
     Eval {
@@ -188,10 +191,18 @@ fn env_options(sets: &[String]) -> Result<EnvOptions> {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Train { config, set, logdir, force } => {
-            let cfg = Config::load(&config, &set)?;
-            let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
-            ifactor_cip::train::pixel_run::train(&cfg, &mut run)?;
+        Command::Train { config, set, logdir, force, resume } => {
+            if let (true, Some(dir)) = (resume, logdir.as_deref()) {
+                let cfg = ifactor_cip::train::probe_run::run_config(dir)?;
+                let latest = ifactor_cip::train::checkpoint::latest(dir)?;
+                let steps = ifactor_cip::train::checkpoint::read_state(&latest)?["env_steps"].as_u64().unwrap_or(0);
+                let mut run = RunDir::resume(dir, steps)?;
+                ifactor_cip::train::pixel_run::train(&cfg, &mut run, true)?;
+            } else {
+                let cfg = Config::load(config.as_deref().expect("clap requires --config without --resume"), &set)?;
+                let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
+                ifactor_cip::train::pixel_run::train(&cfg, &mut run, false)?;
+            }
         }
         Command::Eval { run, episodes, video, seed } => {
             ifactor_cip::train::evaluate::eval_run(&run, episodes, video.as_deref(), seed)?;

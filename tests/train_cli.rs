@@ -86,3 +86,63 @@ fn sigterm_writes_a_checkpoint_before_exit() {
     assert_eq!(checkpoints.len(), 1, "{checkpoints:?}");
     std::fs::remove_dir_all(dir).ok();
 }
+
+/// A tiny CIP agent run on cartpole_factors (the quickstart preset, shrunk).
+const TINY_AGENT: &[&str] = &[
+    "--set", "train.env_steps=400", "--set", "train.prefill=100", "--set", "train.update_every=50", "--set", "train.updates=1",
+    "--set", "train.batch=2", "--set", "train.length=6", "--set", "train.checkpoint_every=100",
+    "--set", "eval.every=200", "--set", "eval.episodes=2",
+    "--set", "world_model.pixels.depth=4", "--set", "world_model.hidden=32", "--set", "world_model.vis_frames=4",
+    "--set", "world_model.head_hidden=[16]", "--set", "actor_critic.hidden=[16]", "--set", "actor_critic.horizon=4",
+];
+
+fn train_agent(dir: &Path) -> std::process::Command {
+    let mut cmd = Command::new(env!("CARGO_BIN_EXE_cip"));
+    cmd.args(["train", "--config", "configs/quickstart.toml", "--logdir", dir.to_str().unwrap(), "--force"]).args(TINY_AGENT).current_dir(env!("CARGO_MANIFEST_DIR"));
+    cmd
+}
+
+/// metrics.jsonl without the columns that time the run.
+fn rows(dir: &Path) -> Vec<serde_json::Map<String, serde_json::Value>> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut row: serde_json::Map<String, serde_json::Value> = serde_json::from_str(l).unwrap();
+            row.retain(|k, _| !["wall_s", "updates_per_s"].contains(&k.as_str()));
+            row
+        })
+        .collect()
+}
+
+#[test]
+fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loads_it() {
+    let base = std::env::temp_dir().join(format!("cip-resume-{}", std::process::id()));
+    let (whole, killed) = (base.join("whole"), base.join("killed"));
+    let out = train_agent(&whole).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("random policy: return"));
+
+    let mut child = train_agent(&killed).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let start = std::time::Instant::now();
+    while !killed.join("checkpoints/step_0000000200").exists() {
+        assert!(start.elapsed().as_secs() < 300, "no checkpoint at 200 env steps");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let out = cip(&["train", "--resume", "--logdir", killed.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("resumed from"));
+    let (a, b) = (rows(&whole), rows(&killed));
+    assert!(a.len() >= 7 && a.iter().any(|r| r.contains_key("eval_return")), "{a:?}");
+    assert_eq!(a, b, "a resumed run logs what the uninterrupted one did");
+
+    let gif = whole.join("eval.gif");
+    let out = cip(&["eval", "--run", whole.to_str().unwrap(), "--episodes", "2", "--video", gif.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("over 2 episodes: return"));
+    let bytes = std::fs::read(&gif).unwrap();
+    assert!(bytes.starts_with(b"GIF89a") && whole.join("videos").read_dir().unwrap().count() == 1);
+    std::fs::remove_dir_all(base).ok();
+}

@@ -147,6 +147,32 @@ def test_vector_env_equals_single_envs():
         assert all(np.float32(r[i]) == np.float32(s[1]) for r, s in zip(rewards, single[1:]))
 
 
+def test_restore_puts_a_copy_back_mid_episode_in_any_later_episode():
+    n = 2
+    acts = np.random.default_rng(1).integers(0, 2, (200, n))
+    vec = envs_py.make_vector("cartpole_factors", n)
+    vec.reset(seed=3)
+    episode, since = [0] * n, [[] for _ in range(n)]
+    for t in range(120):
+        obs, _, term, trunc, _ = vec.step(acts[t])
+        for i in range(n):
+            if term[i] or trunc[i]:
+                episode[i] += 1
+                since[i] = []
+            else:
+                since[i].append(acts[t, i])
+    assert episode[0] > 0, "the test needs a copy in a later episode"
+    after = [vec.step(acts[120 + k])[0].copy() for k in range(3)]
+    vec.close()
+    fresh = envs_py.make_vector("cartpole_factors", n)
+    fresh.reset(seed=0)
+    for i in range(n):
+        assert np.array_equal(fresh.restore(i, 3 + i, episode[i], since[i]), obs[i])
+    again = [fresh.step(acts[120 + k])[0].copy() for k in range(3)]
+    fresh.close()
+    assert all(np.array_equal(a, b) for a, b in zip(after, again))
+
+
 def test_vector_env_dmc_equals_single_env():
     acts = np.random.default_rng(0).uniform(-1, 1, (3, 1, 6))
     vec = envs_py.make_vector("dmc/cheetah_run", 1, distractor="video", videos="test", render_quality="fast")

@@ -12,8 +12,9 @@
 //! 3. lambda-returns bootstrap from the slow value target; each step is weighted by the
 //!    predicted chance that the episode is still running.
 //! 4. The actor maximises the returns: by backpropagation through the dynamics
-//!    (tanh-Normal, or straight-through), or by REINFORCE with the value as baseline. Both
-//!    add an entropy bonus. The value regresses on the returns.
+//!    (tanh-Normal, or straight-through), or by REINFORCE with the value as baseline (the
+//!    advantages standardised over the batch). Both add an entropy bonus. The value
+//!    regresses on the returns.
 //! 5. `cip`: the inverse model q is fitted by maximum likelihood on real posterior
 //!    transitions, with the same swap applied to s_t and s_t+1 of a transition.
 
@@ -92,6 +93,17 @@ pub struct ActorCritic {
     pub inverse_opt: Option<Adam>,
     /// Updates done, for the slow target's schedule.
     pub updates: u64,
+}
+
+/// Advantages shifted and scaled to weighted mean 0 and std 1 over the batch: the actor's
+/// step then does not depend on the return scale, and a value that has not yet caught up
+/// (all advantages positive) does not push every sampled action up.
+fn standardise(a: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let total = w.sum_all()?;
+    let mean = ((a * w)?.sum_all()? / &total)?;
+    let centred = a.broadcast_sub(&mean)?;
+    let std = ((centred.sqr()? * w)?.sum_all()? / &total)?.sqrt()?;
+    Ok(centred.broadcast_div(&(std + 1e-6)?)?)
 }
 
 fn mean_of(steps: &[Tensor]) -> Result<Tensor> {
@@ -247,7 +259,7 @@ impl ActorCritic {
             ((&ret * &w)?.mean_all()? + ((&entropy * &w)?.mean_all()? * self.cfg.entropy)?)?.neg()?
         } else {
             let baseline = Tensor::stack(&traj.features[..h].iter().map(|f| self.value.online(&f.detach())).collect::<candle_core::Result<Vec<_>>>()?, 0)?;
-            let advantage = (&ret - baseline)?.detach();
+            let advantage = standardise(&(&ret - baseline)?.detach(), &w)?;
             let score = ((&log_pi * &advantage)? + (&entropy * self.cfg.entropy)?)?;
             (score * &w)?.mean_all()?.neg()?
         };

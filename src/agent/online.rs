@@ -38,6 +38,32 @@ impl OnlineFilter {
         Ok(&self.state)
     }
 
+    /// The filter's state as named tensors (`h.<slot>`, `z.<slot>`, `prev_action`), for checkpoints.
+    pub fn tensors(&self) -> std::collections::HashMap<String, Tensor> {
+        let mut t: std::collections::HashMap<String, Tensor> = std::collections::HashMap::new();
+        for (j, (h, z)) in self.state.h.iter().zip(&self.state.z).enumerate() {
+            t.insert(format!("h.{j}"), h.clone());
+            t.insert(format!("z.{j}"), z.clone());
+        }
+        t.insert("prev_action".into(), self.prev_action.clone());
+        t
+    }
+
+    /// Take the state of [`OnlineFilter::tensors`] back; shapes must match.
+    pub fn load(&mut self, t: &std::collections::HashMap<String, Tensor>) -> crate::Result<()> {
+        let get = |k: &str, like: &Tensor| -> crate::Result<Tensor> {
+            match t.get(k) {
+                Some(v) if v.shape() == like.shape() => Ok(v.clone()),
+                _ => Err(crate::Error::Msg(format!("checkpoint: the filter state has no {k} of shape {:?}", like.dims()))),
+            }
+        };
+        let h = self.state.h.iter().enumerate().map(|(j, like)| get(&format!("h.{j}"), like)).collect::<crate::Result<_>>()?;
+        let z = self.state.z.iter().enumerate().map(|(j, like)| get(&format!("z.{j}"), like)).collect::<crate::Result<_>>()?;
+        self.prev_action = get("prev_action", &self.prev_action)?;
+        self.state = State { h, z };
+        Ok(())
+    }
+
     /// The actions just sent to the envs, which lead to the next frames.
     pub fn record_action(&mut self, action: &Tensor) {
         self.prev_action = action.detach();

@@ -225,6 +225,23 @@ impl PyVecEnv {
         std::iter::once(self.n).chain(self.spec.obs_shape.iter().copied()).collect()
     }
 
+    /// Put copy `i` back after `actions` of its episode `episode`, the copy having been
+    /// reset with `seed` (envs_py's `VectorEnv.restore`). Returns that frame.
+    pub fn restore(&mut self, i: usize, seed: u64, episode: u64, actions: &[Vec<f32>]) -> Result<Tensor> {
+        let spec = &self.spec;
+        with_python(|py| {
+            let run = || -> PyResult<Tensor> {
+                let list = PyList::empty(py);
+                for row in actions {
+                    list.append(action_object(py, &spec.action, row)?)?;
+                }
+                let frame = self.env.bind(py).call_method1("restore", (i, seed, episode, list))?;
+                obs_tensor(py, &frame, spec.obs_dtype, &spec.obs_shape)
+            };
+            run().map_err(|e| env_error(&spec.task, py, e))
+        })
+    }
+
     pub fn close(&mut self) -> Result<()> {
         with_python(|py| self.env.bind(py).call_method0("close").map(|_| ()).map_err(|e| env_error(&self.spec.task, py, e)))
     }

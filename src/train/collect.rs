@@ -1,10 +1,15 @@
 //! Stepping a vector env and writing what happens into the sequence replay.
+//!
+//! Copy i starts with seed `seed + i`, and its episode k is reset with envs_py's
+//! `episode_seed(seed + i, k)`: an episode is a function of its seed and its actions. That
+//! is what lets a resumed run put every copy back mid-episode ([`Collector::resume`]).
 
 use candle_core::Tensor;
+use serde::{Deserialize, Serialize};
 
 use crate::env::python::PyVecEnv;
 use crate::env::VecEnv;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::train::replay::SequenceReplay;
 
 /// The frames of a (n, H, W, C) uint8 batch, one byte vector per copy.
@@ -12,12 +17,26 @@ fn frames(obs: &Tensor) -> Result<Vec<Vec<u8>>> {
     (0..obs.dim(0)?).map(|i| Ok(obs.get(i)?.flatten_all()?.to_vec1::<u8>()?)).collect()
 }
 
+/// What a checkpoint keeps of a collector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct CollectorState {
+    pub env_steps: u64,
+    pub faults: u64,
+    /// Episodes begun so far by each copy, less one: the index of its current episode.
+    pub episodes: Vec<u64>,
+    pub first: Vec<bool>,
+    pub returns: Vec<f64>,
+    pub finished: Vec<f64>,
+}
+
 pub struct Collector {
     pub env: PyVecEnv,
     /// Current frame of each copy.
     pub obs: Tensor,
+    seed: u64,
     /// Whether each copy's current frame is the first of an episode.
     pub first: Vec<bool>,
+    episodes: Vec<u64>,
     returns: Vec<f64>,
     /// Returns of the episodes finished since the last [`Collector::take_returns`].
     finished: Vec<f64>,
@@ -35,7 +54,37 @@ impl Collector {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector { env, obs, first: vec![true; n], returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
+        Ok(Collector { env, obs, seed, first: vec![true; n], episodes: vec![0; n], returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
+    }
+
+    /// Put every copy of a fresh `env` back where `state` left it: reset it with its
+    /// current episode's seed and replay that episode's actions, as `replay` holds them.
+    /// The frame reached must equal the replay's last one.
+    pub fn resume(mut env: PyVecEnv, seed: u64, state: CollectorState, replay: &SequenceReplay) -> Result<Self> {
+        env.reset(Some(seed))?;
+        let mut rows = Vec::new();
+        for (i, &episode) in state.episodes.iter().enumerate() {
+            let (actions, last) = replay.open_episode_actions(i).ok_or_else(|| Error::Msg(format!("resume: the replay has no open episode for env copy {i}")))?;
+            let frame = env.restore(i, seed + i as u64, episode, &actions)?;
+            if frame.flatten_all()?.to_vec1::<u8>()? != last {
+                return Err(Error::Msg(format!(
+                    "resume: env copy {i} did not come back to the frame it was at ({} actions into episode {episode}); the task is not deterministic given its seed, so this run cannot resume exactly",
+                    actions.len()
+                )));
+            }
+            rows.push(frame.unsqueeze(0)?);
+        }
+        let obs = Tensor::cat(&rows, 0)?;
+        Ok(Collector { env, obs, seed, first: state.first, episodes: state.episodes, returns: state.returns, finished: state.finished, env_steps: state.env_steps, faults: state.faults })
+    }
+
+    pub fn state(&self) -> CollectorState {
+        CollectorState { env_steps: self.env_steps, faults: self.faults, episodes: self.episodes.clone(), first: self.first.clone(), returns: self.returns.clone(), finished: self.finished.clone() }
+    }
+
+    /// The seed copy 0 was first reset with.
+    pub fn seed(&self) -> u64 {
+        self.seed
     }
 
     /// Step every copy with `actions` (n, A) and record the transitions. An env that raised
@@ -59,6 +108,7 @@ impl Collector {
             self.first[i] = done;
             if done {
                 self.finished.push(std::mem::take(&mut self.returns[i]));
+                self.episodes[i] += 1;
                 replay.start_episode(i, &next[i])?;
             }
         }

@@ -4,11 +4,13 @@
 //! write checkpoints. `agent = "world_model"` collects with random actions throughout and
 //! trains the world model alone (the data of the identifiability probe, DESIGN 3.6).
 
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::agent::actor_critic::{ActorCritic, PixelAgent};
@@ -18,9 +20,9 @@ use crate::env::python::PyVecEnv;
 use crate::env::{random_action, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::train::checkpoint::{self, weights};
-use crate::train::collect::Collector;
+use crate::train::collect::{Collector, CollectorState};
 use crate::train::evaluate::{evaluate, Evaluation, Policy};
-use crate::train::noise::Noise;
+use crate::train::noise::{rng_from_state, rng_state, Noise};
 use crate::train::replay::SequenceReplay;
 use crate::train::run_dir::{Row, RunDir};
 use crate::world_model::learner::WorldModelLearner;
@@ -82,9 +84,23 @@ impl PixelLearner {
         Ok(files)
     }
 
+    /// Load the optimiser moments of checkpoint `dir` (after [`PixelLearner::restore_weights`]).
+    fn restore_optimisers(&mut self, dir: &std::path::Path) -> Result<()> {
+        self.wm.opt.load_state(&checkpoint::read(dir, "world_model_adam")?)?;
+        self.wm.estimator_opt.load_state(&checkpoint::read(dir, "estimators_adam")?)?;
+        if let Some(ac) = self.ac.as_mut() {
+            ac.actor_opt.load_state(&checkpoint::read(dir, "actor_adam")?)?;
+            ac.value_opt.load_state(&checkpoint::read(dir, "value_adam")?)?;
+            if let Some(opt) = ac.inverse_opt.as_mut() {
+                opt.load_state(&checkpoint::read(dir, "inverse_adam")?)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Load the weights of checkpoint `dir` (not the optimiser state).
     pub fn restore_weights(&self, dir: &std::path::Path) -> Result<()> {
-        let mut pairs = vec![("world_model", &self.wm.params)];
+        let mut pairs = vec![("world_model", &self.wm.params), ("estimators", &self.wm.estimator_params)];
         if let Some(ac) = &self.ac {
             pairs.extend([("actor", &ac.actor_params), ("value", &ac.value.params), ("value_target", &ac.value.target_params)]);
             if ac.inverse_opt.is_some() {
@@ -94,12 +110,6 @@ impl PixelLearner {
         for (name, params) in pairs {
             checkpoint::restore(params, &checkpoint::read(dir, name)?, dir)?;
         }
-        Ok(())
-    }
-
-    fn save(&self, run: &RunDir, cfg: &Config, env_steps: u64, updates: u64) -> Result<()> {
-        let state = json!({"env_steps": env_steps, "updates": updates, "name": cfg.name, "agent": cfg.agent});
-        checkpoint::save(&run.path, env_steps, &self.files()?, &state, cfg.train.keep_checkpoints)?;
         Ok(())
     }
 }
@@ -117,114 +127,259 @@ fn log_eval(row: &mut Row, prefix: &str, e: &Evaluation) {
     row.insert(format!("{prefix}_return_std"), std);
 }
 
-pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
-    let seeds = Seeds::new(cfg.seed);
-    let env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
-    let spec = env.spec().clone();
-    if !spec.is_pixels() {
-        return Err(Error::config("env.task", format!("{} has state observations; the pixel agents and the world model need pixels", spec.task)));
-    }
-    let (n, action_dim) = (cfg.env.num_envs, spec.action.dim());
-    let device = Device::Cpu;
-    let mut learner = PixelLearner::new(cfg, &spec, seeds.init, &device)?;
-    let mut eval_env = match learner.ac {
-        Some(_) => Some(PyVecEnv::new(&cfg.env.task, cfg.eval.episodes.min(n), &cfg.env_options()?)?),
-        None => None,
-    };
-    let mut replay = SequenceReplay::new(&spec.obs_shape, action_dim, cfg.train.replay_capacity);
-    let mut collector = Collector::new(env, seeds.env, &mut replay)?;
-    let mut filter = learner.ac.as_ref().map(|_| OnlineFilter::new(&learner.wm.model, n, &device)).transpose()?;
-    let (mut action_rng, mut replay_rng) = (ChaCha8Rng::seed_from_u64(seeds.actions), ChaCha8Rng::seed_from_u64(seeds.replay));
-    let mut noise = Noise::new(seeds.noise);
-    let mut act_noise = Noise::new(seeds.actions ^ 0x5a);
-    let t = &cfg.train;
-    let eval_every = if cfg.eval.every == 0 { u64::MAX } else { cfg.eval.every as u64 };
-    let (mut updates, mut next_update, mut next_checkpoint, mut next_eval) = (0u64, t.prefill as u64, t.checkpoint_every as u64, eval_every);
-    let start = Instant::now();
-    println!("run directory: {}", run.path.display());
-    let mut first_row = Row::new();
-    if let (Some(env), true) = (eval_env.as_mut(), cfg.eval.random_baseline) {
-        let random = evaluate(env, &Policy::Random, cfg.eval.episodes, seeds.eval_env, false)?;
-        let (mean, std) = random.mean_std();
-        println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
-        log_eval(&mut first_row, "random", &random);
-    }
-    crate::train::signals::install();
-    while collector.env_steps < t.env_steps as u64 {
-        if crate::train::signals::stop_requested() {
-            learner.save(run, cfg, collector.env_steps, updates)?;
-            println!("stopped by a signal at {} env steps; checkpoint written", collector.env_steps);
-            return Ok(());
+/// Where the loop's schedules stand.
+#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+struct Counters {
+    updates: u64,
+    next_update: u64,
+    next_checkpoint: u64,
+    next_eval: u64,
+}
+
+/// A pixel run in progress: everything a checkpoint must hold to continue it exactly.
+pub struct PixelRun<'a> {
+    cfg: &'a Config,
+    seeds: Seeds,
+    learner: PixelLearner,
+    replay: SequenceReplay,
+    collector: Collector,
+    filter: Option<OnlineFilter>,
+    eval_env: Option<PyVecEnv>,
+    action_rng: ChaCha8Rng,
+    replay_rng: ChaCha8Rng,
+    noise: Noise,
+    act_noise: Noise,
+    counters: Counters,
+    start: Instant,
+}
+
+impl<'a> PixelRun<'a> {
+    /// A fresh run, or (`resume`) the one whose latest checkpoint is in `run`.
+    pub fn new(cfg: &'a Config, run: &RunDir, resume: bool) -> Result<Self> {
+        let seeds = Seeds::new(cfg.seed);
+        let env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
+        let spec = env.spec().clone();
+        if !spec.is_pixels() {
+            return Err(Error::config("env.task", format!("{} has state observations; the pixel agents and the world model need pixels", spec.task)));
         }
-        let prefill = collector.env_steps < t.prefill as u64;
-        let actions = match (learner.ac.as_ref(), filter.as_mut()) {
-            (Some(ac), Some(f)) => {
-                let wm = &learner.wm.model;
-                let state = f.observe(wm, &collector.obs, &collector.first, true, &mut act_noise)?;
-                let a = if prefill { None } else { Some(ac.act(&wm.rssm, state, Some((cfg.actor_critic.explore, &mut act_noise)))?) };
-                let a = match a {
-                    Some(a) => a,
-                    None => random_actions(&spec, n, &mut action_rng)?,
-                };
-                f.record_action(&a);
-                a
-            }
-            _ => random_actions(&spec, n, &mut action_rng)?,
+        let (n, device) = (cfg.env.num_envs, Device::Cpu);
+        let mut learner = PixelLearner::new(cfg, &spec, seeds.init, &device)?;
+        let eval_env = match learner.ac {
+            Some(_) => Some(PyVecEnv::new(&cfg.env.task, cfg.eval.episodes.min(n), &cfg.env_options()?)?),
+            None => None,
         };
-        collector.step(&actions, &mut replay)?;
-        if collector.env_steps >= next_update && replay.windows(t.length) > 0 {
-            next_update = collector.env_steps + t.update_every as u64;
-            let burst = Instant::now();
-            let mut row = std::mem::take(&mut first_row);
-            for _ in 0..t.updates {
-                let batch = replay.sample(t.batch, t.length, &mut replay_rng, &device)?;
-                let (metrics, rollout) = learner.wm.step(&batch, &mut noise)?;
-                accumulate(&mut row, metrics, t.updates);
-                if let Some(ac) = learner.ac.as_mut() {
-                    let m = ac.update(&learner.wm.model, &rollout, &batch.prev_actions, &mut noise)?;
-                    accumulate(&mut row, m, t.updates);
-                }
-                updates += 1;
+        let mut filter = learner.ac.as_ref().map(|_| OnlineFilter::new(&learner.wm.model, n, &device)).transpose()?;
+        let t = &cfg.train;
+        let eval_every = if cfg.eval.every == 0 { u64::MAX } else { cfg.eval.every as u64 };
+        if !resume {
+            let mut replay = SequenceReplay::new(&spec.obs_shape, spec.action.dim(), t.replay_capacity);
+            let collector = Collector::new(env, seeds.env, &mut replay)?;
+            let counters = Counters { updates: 0, next_update: t.prefill as u64, next_checkpoint: t.checkpoint_every as u64, next_eval: eval_every };
+            return Ok(PixelRun {
+                cfg,
+                learner,
+                replay,
+                collector,
+                filter,
+                eval_env,
+                action_rng: ChaCha8Rng::seed_from_u64(seeds.actions),
+                replay_rng: ChaCha8Rng::seed_from_u64(seeds.replay),
+                noise: Noise::new(seeds.noise),
+                act_noise: Noise::new(seeds.actions ^ 0x5a),
+                counters,
+                seeds,
+                start: Instant::now(),
+            });
+        }
+        let dir = checkpoint::latest(&run.path)?;
+        let state = checkpoint::read_state(&dir)?;
+        let missing = |what: &str| Error::Msg(format!("{}: state.json has no {what}; only the latest checkpoint of a run can be resumed", dir.display()));
+        learner.restore_weights(&dir)?;
+        learner.restore_optimisers(&dir)?;
+        let field = |k: &str| state.get(k).cloned().ok_or_else(|| missing(k));
+        let parse = |k: &str| -> Result<serde_json::Value> { field(k) };
+        let counters: Counters = serde_json::from_value(parse("counters")?).map_err(|e| Error::Msg(format!("{}: {e}", dir.display())))?;
+        if let Some(ac) = learner.ac.as_mut() {
+            ac.updates = parse("actor_critic_updates")?.as_u64().ok_or_else(|| missing("actor_critic_updates"))?;
+        }
+        learner.wm.non_finite = parse("non_finite")?.as_u64().ok_or_else(|| missing("non_finite"))? as usize;
+        if let Some(f) = filter.as_mut() {
+            f.load(&checkpoint::read(&dir, "filter")?)?;
+        }
+        let replay = SequenceReplay::load(&replay_path(&run.path, counters_step(&state)?), &spec.obs_shape, spec.action.dim())?;
+        let collector_state: CollectorState = serde_json::from_value(parse("collector")?).map_err(|e| Error::Msg(format!("{}: {e}", dir.display())))?;
+        let collector = Collector::resume(env, seeds.env, collector_state, &replay)?;
+        let rngs = parse("rngs")?;
+        println!("resumed from {} ({} env steps, {} updates)", dir.display(), collector.env_steps, counters.updates);
+        Ok(PixelRun {
+            cfg,
+            learner,
+            replay,
+            collector,
+            filter,
+            eval_env,
+            action_rng: rng_from_state(&rngs["actions"])?,
+            replay_rng: rng_from_state(&rngs["replay"])?,
+            noise: Noise { rng: rng_from_state(&rngs["noise"])? },
+            act_noise: Noise { rng: rng_from_state(&rngs["act_noise"])? },
+            counters,
+            seeds,
+            start: Instant::now(),
+        })
+    }
+
+    /// Weights, optimisers, the filter, counters, RNGs and the collector's state in
+    /// `checkpoints/step_<n>/`, and the replay in `checkpoints/replay_<n>.safetensors`
+    /// (only the latest checkpoint keeps one: older ones hold weights for `cip eval`).
+    fn checkpoint(&self, run: &RunDir) -> Result<()> {
+        let step = self.collector.env_steps;
+        let mut files = self.learner.files()?;
+        if let Some(f) = &self.filter {
+            files.push(("filter", f.tensors()));
+        }
+        self.replay.save(&replay_path(&run.path, step))?;
+        let state = json!({
+            "env_steps": step,
+            "name": self.cfg.name,
+            "agent": self.cfg.agent,
+            "counters": self.counters,
+            "actor_critic_updates": self.learner.ac.as_ref().map_or(0, |ac| ac.updates),
+            "non_finite": self.learner.wm.non_finite,
+            "collector": self.collector.state(),
+            "rngs": {
+                "actions": rng_state(&self.action_rng),
+                "replay": rng_state(&self.replay_rng),
+                "noise": rng_state(&self.noise.rng),
+                "act_noise": rng_state(&self.act_noise.rng),
+            },
+        });
+        checkpoint::save(&run.path, step, &files, &state, self.cfg.train.keep_checkpoints)?;
+        for entry in std::fs::read_dir(run.path.join("checkpoints")).map_err(|e| Error::io(&run.path, e))?.flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            if name.starts_with("replay_") && entry.path() != replay_path(&run.path, step) {
+                std::fs::remove_file(entry.path()).map_err(|e| Error::io(&entry.path(), e))?;
             }
-            let returns = collector.take_returns();
-            if !returns.is_empty() {
-                row.insert("return".into(), returns.iter().sum::<f64>() / returns.len() as f64);
+        }
+        Ok(())
+    }
+
+    /// The actions for the current frames: random during prefill (and for the world model
+    /// alone), else the exploring actor on the filtered state.
+    fn act(&mut self) -> Result<Tensor> {
+        let spec = self.collector.env.spec().clone();
+        let n = self.cfg.env.num_envs;
+        let prefill = self.collector.env_steps < self.cfg.train.prefill as u64;
+        let (Some(ac), Some(f)) = (self.learner.ac.as_ref(), self.filter.as_mut()) else {
+            return random_actions(&spec, n, &mut self.action_rng);
+        };
+        let wm = &self.learner.wm.model;
+        let state = f.observe(wm, &self.collector.obs, &self.collector.first, true, &mut self.act_noise)?;
+        let a = if prefill { random_actions(&spec, n, &mut self.action_rng)? } else { ac.act(&wm.rssm, state, Some((self.cfg.actor_critic.explore, &mut self.act_noise)))? };
+        f.record_action(&a);
+        Ok(a)
+    }
+
+    /// One burst of updates, with the evaluation when it is due: the metrics row.
+    fn burst(&mut self, mut row: Row) -> Result<Row> {
+        let t = &self.cfg.train;
+        let started = Instant::now();
+        for _ in 0..t.updates {
+            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
+            let (metrics, rollout) = self.learner.wm.step(&batch, &mut self.noise)?;
+            accumulate(&mut row, metrics, t.updates);
+            if let Some(ac) = self.learner.ac.as_mut() {
+                accumulate(&mut row, ac.update(&self.learner.wm.model, &rollout, &batch.prev_actions, &mut self.noise)?, t.updates);
             }
-            if let (Some(env), Some(ac), true) = (eval_env.as_mut(), learner.ac.as_ref(), collector.env_steps >= next_eval) {
-                next_eval += eval_every;
-                let e = evaluate(env, &Policy::Agent { wm: &learner.wm.model, ac }, cfg.eval.episodes, seeds.eval_env, false)?;
-                log_eval(&mut row, "eval", &e);
+            self.counters.updates += 1;
+        }
+        let updates_per_s = t.updates as f64 / started.elapsed().as_secs_f64();
+        let returns = self.collector.take_returns();
+        if !returns.is_empty() {
+            row.insert("return".into(), returns.iter().sum::<f64>() / returns.len() as f64);
+        }
+        let steps = self.collector.env_steps;
+        if let (Some(env), Some(ac), true) = (self.eval_env.as_mut(), self.learner.ac.as_ref(), steps >= self.counters.next_eval) {
+            self.counters.next_eval += self.cfg.eval.every as u64;
+            log_eval(&mut row, "eval", &evaluate(env, &Policy::Agent { wm: &self.learner.wm.model, ac }, self.cfg.eval.episodes, self.seeds.eval_env, false)?);
+        }
+        row.insert("env_steps".into(), steps as f64);
+        row.insert("env_faults".into(), self.collector.faults as f64);
+        row.insert("updates".into(), self.counters.updates as f64);
+        row.insert("updates_per_s".into(), updates_per_s);
+        row.insert("wall_s".into(), self.start.elapsed().as_secs_f64());
+        Ok(row)
+    }
+
+    /// Collect, update, evaluate and checkpoint until `train.env_steps`; then the final
+    /// evaluation (with a GIF in `videos/`) and checkpoint.
+    pub fn run(mut self, run: &mut RunDir) -> Result<()> {
+        let cfg = self.cfg;
+        let t = &cfg.train;
+        println!("run directory: {}", run.path.display());
+        let mut row = Row::new();
+        if let (Some(env), true, 0) = (self.eval_env.as_mut(), cfg.eval.random_baseline, self.collector.env_steps) {
+            let random = evaluate(env, &Policy::Random, cfg.eval.episodes, self.seeds.eval_env, false)?;
+            let (mean, std) = random.mean_std();
+            println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+            log_eval(&mut row, "random", &random);
+        }
+        let bar = progress_bar(t.env_steps as u64);
+        bar.set_position(self.collector.env_steps);
+        crate::train::signals::install();
+        while self.collector.env_steps < t.env_steps as u64 {
+            if crate::train::signals::stop_requested() {
+                bar.finish_and_clear();
+                self.checkpoint(run)?;
+                println!("stopped by a signal at {} env steps; checkpoint written (continue with --resume)", self.collector.env_steps);
+                return Ok(());
             }
-            row.insert("env_steps".into(), collector.env_steps as f64);
-            row.insert("env_faults".into(), collector.faults as f64);
-            row.insert("updates".into(), updates as f64);
-            row.insert("updates_per_s".into(), t.updates as f64 / burst.elapsed().as_secs_f64());
-            row.insert("env_steps_per_s".into(), collector.env_steps as f64 / start.elapsed().as_secs_f64());
-            row.insert("wall_s".into(), start.elapsed().as_secs_f64());
-            print_row(&row, t.env_steps);
+            let actions = self.act()?;
+            self.collector.step(&actions, &mut self.replay)?;
+            bar.set_position(self.collector.env_steps);
+            if self.collector.env_steps >= self.counters.next_update && self.replay.windows(t.length) > 0 {
+                self.counters.next_update = self.collector.env_steps + t.update_every as u64;
+                let done = self.burst(std::mem::take(&mut row))?;
+                say(&bar, row_line(&done, t.env_steps));
+                bar.set_message(bar_message(&done));
+                run.log(done)?;
+            }
+            if self.collector.env_steps >= self.counters.next_checkpoint {
+                self.counters.next_checkpoint += t.checkpoint_every as u64;
+                self.checkpoint(run)?;
+            }
+        }
+        bar.finish_and_clear();
+        let steps = self.collector.env_steps;
+        if let (Some(env), Some(ac)) = (self.eval_env.as_mut(), self.learner.ac.as_ref()) {
+            let e = evaluate(env, &Policy::Agent { wm: &self.learner.wm.model, ac }, cfg.eval.episodes, self.seeds.eval_env, true)?;
+            let (mean, std) = e.mean_std();
+            println!("final evaluation: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+            let mut row = Row::from([("env_steps".to_string(), steps as f64), ("wall_s".to_string(), self.start.elapsed().as_secs_f64())]);
+            log_eval(&mut row, "eval", &e);
             run.log(row)?;
+            if let Some(rec) = &e.recording {
+                let dir = run.path.join("videos");
+                std::fs::create_dir_all(&dir).map_err(|err| Error::io(&dir, err))?;
+                rec.write_gif(Some(&self.learner.wm.model), &dir.join(format!("eval_{steps:010}.gif")))?;
+            }
         }
-        if collector.env_steps >= next_checkpoint {
-            next_checkpoint += t.checkpoint_every as u64;
-            learner.save(run, cfg, collector.env_steps, updates)?;
-        }
+        self.checkpoint(run)?;
+        println!("done: {steps} env steps, {} updates in {:.0} s", self.counters.updates, self.start.elapsed().as_secs_f64());
+        Ok(())
     }
-    if let (Some(env), Some(ac)) = (eval_env.as_mut(), learner.ac.as_ref()) {
-        let e = evaluate(env, &Policy::Agent { wm: &learner.wm.model, ac }, cfg.eval.episodes, seeds.eval_env, true)?;
-        let (mean, std) = e.mean_std();
-        println!("final evaluation: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
-        let mut row = Row::from([("env_steps".to_string(), collector.env_steps as f64), ("wall_s".to_string(), start.elapsed().as_secs_f64())]);
-        log_eval(&mut row, "eval", &e);
-        run.log(row)?;
-        if let Some(rec) = &e.recording {
-            let dir = run.path.join("videos");
-            std::fs::create_dir_all(&dir).map_err(|err| Error::io(&dir, err))?;
-            rec.write_gif(Some(&learner.wm.model), &dir.join(format!("eval_{:010}.gif", collector.env_steps)))?;
-        }
-    }
-    learner.save(run, cfg, collector.env_steps, updates)?;
-    println!("done: {} env steps, {updates} updates in {:.0} s", collector.env_steps, start.elapsed().as_secs_f64());
-    Ok(())
+}
+
+fn replay_path(run: &Path, step: u64) -> PathBuf {
+    run.join("checkpoints").join(format!("replay_{step:010}.safetensors"))
+}
+
+fn counters_step(state: &serde_json::Value) -> Result<u64> {
+    state["env_steps"].as_u64().ok_or_else(|| Error::Msg("checkpoint: state.json has no env_steps".into()))
+}
+
+/// `cip train`: a new run in `run`, or (`resume`) the continuation of the one there.
+pub fn train(cfg: &Config, run: &mut RunDir, resume: bool) -> Result<()> {
+    PixelRun::new(cfg, run, resume)?.run(run)
 }
 
 fn random_actions(spec: &EnvSpec, n: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
@@ -232,7 +387,35 @@ fn random_actions(spec: &EnvSpec, n: usize, rng: &mut ChaCha8Rng) -> Result<Tens
     Ok(Tensor::from_vec(rows, (n, spec.action.dim()), &Device::Cpu)?)
 }
 
-fn print_row(row: &Row, total: usize) {
+/// The progress bar of a run (drawn on stderr when it is a terminal, hidden otherwise).
+fn progress_bar(total: u64) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::new(total);
+    let style = indicatif::ProgressStyle::with_template("{bar:30} {pos}/{len} env steps | {per_sec} | {msg} | ETA {eta}").expect("a valid template");
+    bar.set_style(style);
+    bar
+}
+
+/// A line above the bar, or on stdout when the bar is hidden (not a terminal).
+fn say(bar: &indicatif::ProgressBar, line: String) {
+    if bar.is_hidden() {
+        println!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
+/// Updates per second, the latest return and evaluation, for the progress bar.
+fn bar_message(row: &Row) -> String {
+    let mut msg = format!("{:.2} upd/s", row.get("updates_per_s").copied().unwrap_or(0.0));
+    for (key, label) in [("return", "return"), ("eval_return", "eval")] {
+        if let Some(v) = row.get(key) {
+            msg += &format!(" | {label} {v:.1}");
+        }
+    }
+    msg
+}
+
+fn row_line(row: &Row, total: usize) -> String {
     let get = |k: &str| row.get(k).copied();
     let mut line = format!("env steps {:>8}/{total} | updates {:>6} | {:.2} upd/s | recon {:.1} kl_ar {:.2}", get("env_steps").unwrap_or(0.0), get("updates").unwrap_or(0.0), get("updates_per_s").unwrap_or(0.0), get("recon").unwrap_or(0.0), get("kl_ar").unwrap_or(0.0));
     for (key, label) in [("imag_return", "imag"), ("return", "return"), ("eval_return", "eval")] {
@@ -240,5 +423,5 @@ fn print_row(row: &Row, total: usize) {
             line += &format!(" | {label} {v:.1}");
         }
     }
-    println!("{line}");
+    line
 }

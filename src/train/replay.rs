@@ -127,6 +127,13 @@ impl SequenceReplay {
         }
     }
 
+    /// The actions taken so far in the open episode of `stream`, and its last frame.
+    pub fn open_episode_actions(&self, stream: usize) -> Option<(Vec<Vec<f32>>, Vec<u8>)> {
+        let ep = self.episodes.iter().rev().find(|e| e.open && e.stream == stream)?;
+        let actions = ep.prev_actions.chunks(self.action_dim).skip(1).map(<[f32]>::to_vec).collect();
+        Some((actions, ep.frames[ep.frames.len() - self.frame_len()..].to_vec()))
+    }
+
     /// Number of windows of `length` steps, over all episodes.
     pub fn windows(&self, length: usize) -> usize {
         let fl = self.frame_len();

@@ -59,6 +59,26 @@ impl RunDir {
         Ok(run)
     }
 
+    /// Reopen the run at `path` to continue it from a checkpoint at `env_steps`: rows logged
+    /// after it (by the run that died) are dropped from metrics.jsonl, as the resumed run
+    /// logs them again; TensorBoard gets a new events file.
+    pub fn resume(path: &Path, env_steps: u64) -> Result<RunDir> {
+        let jsonl = path.join("metrics.jsonl");
+        let text = if jsonl.exists() { fs::read_to_string(&jsonl).map_err(|e| Error::io(&jsonl, e))? } else { String::new() };
+        let mut rows = Vec::new();
+        for (i, line) in text.lines().enumerate() {
+            let row: Row = serde_json::from_str(line).map_err(|e| Error::Msg(format!("{}:{}: {e}", jsonl.display(), i + 1)))?;
+            if row.get("env_steps").is_some_and(|&s| s as u64 > env_steps) {
+                break;
+            }
+            rows.push(row);
+        }
+        let kept: String = rows.iter().map(|r| serde_json::to_string(r).expect("plain numbers") + "\n").collect();
+        write_atomic(&jsonl, kept.as_bytes())?;
+        let events = EventWriter::create(path)?;
+        Ok(RunDir { path: path.to_path_buf(), rows, events })
+    }
+
     /// Append a row to metrics.jsonl, rewrite metrics.csv (columns: the union of keys), and
     /// write every value to TensorBoard at step `env_steps` (or the row's index).
     pub fn log(&mut self, row: Row) -> Result<()> {
