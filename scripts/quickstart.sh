@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Set up (idempotently), then run the main job. Until the agent lands this is the
-# environment preview: dmc/walker_walk over real video, written to runs/preview.png.
+# Set up (idempotently), then run the main job: the CIP agent on cartpole_factors from
+# pixels (configs/quickstart.toml, about 20 minutes on 2 cores), in a new run directory
+# runs/quickstart-cartpole_factors-<timestamp>. Extra arguments go to `cip train`
+# (e.g. --logdir DIR). An interrupted run continues with
+#   target/release/cip train --resume --logdir <its directory>
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-mkdir -p runs
-target/release/cip envs --preview dmc/walker_walk --set distractor=video --out runs/preview.png "$@"
+exec target/release/cip train --config configs/quickstart.toml "$@"

@@ -22,6 +22,13 @@ fn train(dir: &Path, extra: &[&str]) -> std::process::Output {
     cip(&args)
 }
 
+/// The entries of a run's checkpoints/ directory, sorted.
+fn checkpoint_names(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> = std::fs::read_dir(dir.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().to_string()).collect();
+    names.sort();
+    names
+}
+
 #[test]
 fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     let dir = std::env::temp_dir().join(format!("cip-train-{}", std::process::id()));
@@ -35,8 +42,8 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     let last = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().last().unwrap().to_string();
     let row: serde_json::Value = serde_json::from_str(&last).unwrap();
     assert!(row["env_faults"].as_f64().unwrap() > 0.0 && row["recon"].as_f64().unwrap().is_finite(), "{row}");
-    let checkpoints: Vec<_> = std::fs::read_dir(dir.join("checkpoints")).unwrap().collect();
-    assert_eq!(checkpoints.len(), 2, "checkpoints at 120 and 240 env steps");
+    let names = checkpoint_names(&dir);
+    assert_eq!(names, ["replay_0000000240.safetensors", "step_0000000120", "step_0000000240"], "checkpoints at 120 and 240 env steps, the replay beside the latest");
     assert!(std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")));
     // The probe collects with the run's env options: probe a run without injected faults.
     assert!(train(&dir, &[]).status.success());
@@ -82,8 +89,8 @@ fn sigterm_writes_a_checkpoint_before_exit() {
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success(), "exit {:?}", out.status);
     assert!(String::from_utf8_lossy(&out.stdout).contains("stopped by a signal"));
-    let checkpoints: Vec<_> = std::fs::read_dir(dir.join("checkpoints")).unwrap().map(|e| e.unwrap().file_name()).collect();
-    assert_eq!(checkpoints.len(), 1, "{checkpoints:?}");
+    let names = checkpoint_names(&dir);
+    assert!(names.len() == 2 && names[0].starts_with("replay_") && names[1].starts_with("step_"), "{names:?}");
     std::fs::remove_dir_all(dir).ok();
 }
 
