@@ -32,6 +32,10 @@ from .videos import VideoPlayer, load_clips
 SIZE = 64
 GRAVITY, CART_MASS, POLE_MASS, HALF_LENGTH, FORCE, TAU = 9.8, 1.0, 0.1, 0.5, 10.0, 0.02
 THETA_LIMIT, X_LIMIT = 12 * 2 * np.pi / 360, 2.4
+# Drawn pole length per unit of pole length and pixel scale: 2.4 makes the main pole 29 px,
+# so the 12-degree tilt that ends an episode moves its tip 6 px; the distractor's (1.6)
+# fits its shorter band.
+MAIN_POLE, DISTRACTOR_POLE = 2.4, 1.6
 
 OPTIONS = {
     "background": Option("none", ("none", "video")),
@@ -71,7 +75,7 @@ class _Cartpole:
         return bool(abs(x) > X_LIMIT or abs(theta) > THETA_LIMIT)
 
 
-def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, colour, pole_colour) -> None:
+def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, drawn: float, colour, pole_colour) -> None:
     """Cart as a box on a rail, pole as a 3-pixel line, inside rows [top, top + height)."""
     x, _, theta, _ = state
     cx = int(round(SIZE / 2 + x * scale))
@@ -79,7 +83,7 @@ def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, sc
     img[rail, :] = (110, 110, 110)
     cart_w, cart_h = max(3, int(scale * 0.5)), max(2, int(scale * 0.3))
     img[max(rail - cart_h, 0):rail, max(cx - cart_w // 2, 0):max(min(cx + cart_w // 2 + 1, SIZE), 0)] = colour
-    pole = 2 * HALF_LENGTH * scale * 1.6
+    pole = 2 * HALF_LENGTH * scale * drawn
     for s in np.linspace(0.0, 1.0, 2 * int(pole) + 1):
         px = int(round(cx + s * pole * np.sin(theta)))
         py = int(round(rail - cart_h - s * pole * np.cos(theta)))
@@ -108,8 +112,8 @@ class CartpoleFactors:
         img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
         if self.player is not None:
             img[:] = self.player.current() // 2
-        _draw_cartpole(img, self.main.state, 0, 36, 12.0, (80, 140, 255), (235, 200, 60))
-        _draw_cartpole(img, self.other.state, 37, 23, 9.0, (200, 90, 220), (240, 140, 250))
+        _draw_cartpole(img, self.main.state, 0, 36, 12.0, MAIN_POLE, (80, 140, 255), (235, 200, 60))
+        _draw_cartpole(img, self.other.state, 37, 23, 9.0, DISTRACTOR_POLE, (200, 90, 220), (240, 140, 250))
         img[1:7, SIZE - 7:SIZE - 1] = LIGHT_COLOURS[self.light]
         img[SIZE - 4:SIZE - 1, 1:SIZE - 1] = (40, 40, 40)
         img[SIZE - 4:SIZE - 1, 1:1 + int(round(self.gauge * (SIZE - 2)))] = (250, 250, 250)

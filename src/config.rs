@@ -14,8 +14,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
-use crate::agent::config::ActorCriticConfig;
-use crate::cip::config::CipConfig;
+use crate::agent::config::{ActorCriticConfig, SacConfig};
+use crate::cip::config::{CausalConfig, CipConfig};
 use crate::env::{EnvOptions, OptionValue};
 use crate::error::{Error, Result};
 use crate::world_model::config::{WorldModelConfig, BLOCKS};
@@ -52,6 +52,8 @@ pub struct TrainConfig {
     pub length: usize,
     /// Frames the replay holds at most.
     pub replay_capacity: usize,
+    /// State mode: env steps between two metrics rows (pixel mode writes one per burst).
+    pub log_every: usize,
     /// Env steps between checkpoints, and how many to keep.
     pub checkpoint_every: usize,
     pub keep_checkpoints: usize,
@@ -67,6 +69,7 @@ impl Default for TrainConfig {
             batch: 50,
             length: 50,
             replay_capacity: 1_000_000,
+            log_every: 1000,
             checkpoint_every: 50_000,
             keep_checkpoints: 3,
         }
@@ -104,6 +107,8 @@ pub struct Config {
     pub world_model: WorldModelConfig,
     pub actor_critic: ActorCriticConfig,
     pub cip: CipConfig,
+    pub sac: SacConfig,
+    pub causal: CausalConfig,
 }
 
 impl Default for Config {
@@ -118,13 +123,20 @@ impl Default for Config {
             world_model: WorldModelConfig::default(),
             actor_critic: ActorCriticConfig::default(),
             cip: CipConfig::default(),
+            sac: SacConfig::default(),
+            causal: CausalConfig::default(),
         }
     }
 }
 
 /// `world_model`: random actions, the world model alone. `dreamer`, `ifactor`, `cip`: the
-/// pixel agents of DESIGN 5.1.
-pub const AGENTS: &[&str] = &["world_model", "dreamer", "ifactor", "cip"];
+/// pixel agents of DESIGN 5.1. `sac`, `cip_sac`: the state-vector agents of DESIGN 5.2.
+pub const AGENTS: &[&str] = &["world_model", "dreamer", "ifactor", "cip", "sac", "cip_sac"];
+
+/// Whether `agent` learns from state vectors.
+pub fn is_state_agent(agent: &str) -> bool {
+    agent == "sac" || agent == "cip_sac"
+}
 const TASK_FAMILIES: &[&str] = &["dmc/", "dmc_state/", "gym/", "metaworld/", "metaworld_sparse/"];
 
 /// Edit distance, for "did you mean" hints.
@@ -272,6 +284,9 @@ impl Config {
             ("train.update_every", self.train.update_every),
             ("train.replay_capacity", self.train.replay_capacity),
             ("train.checkpoint_every", self.train.checkpoint_every),
+            ("train.log_every", self.train.log_every),
+            ("causal.sample_size", self.causal.sample_size),
+            ("causal.interval", self.causal.interval),
             ("train.keep_checkpoints", self.train.keep_checkpoints),
         ];
         for (key, v) in positive {

@@ -12,6 +12,7 @@ pub mod error;
 pub mod linalg;
 pub mod nn;
 pub mod world_model;
+pub mod threads;
 pub mod train;
 
 pub use error::{Error, Result};

@@ -161,6 +161,25 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "24,40")]
         p: Vec<usize>,
     },
+    /// SAC and CIP-SAC updates: ours against a PyTorch SAC with the same networks.
+    Sac {
+        /// Also run the PyTorch mirror (bench/sac.py; see scripts/setup-bench.sh).
+        #[arg(long)]
+        peer: bool,
+        /// State and action sizes (default: HalfCheetah's).
+        #[arg(long, default_value_t = 17)]
+        state: usize,
+        #[arg(long, default_value_t = 6)]
+        action: usize,
+        #[arg(long, default_value_t = 256)]
+        hidden: usize,
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+    },
     /// The f32 GEMM peak of this machine.
     Gemm {
         #[arg(long, default_value_t = 1024)]
@@ -194,6 +213,9 @@ fn run(cli: Cli) -> Result<()> {
         Command::Train { config, set, logdir, force, resume } => {
             if let (true, Some(dir)) = (resume, logdir.as_deref()) {
                 let cfg = ifactor_cip::train::probe_run::run_config(dir)?;
+                if ifactor_cip::config::is_state_agent(&cfg.agent) {
+                    return Err(Error::config("--resume", format!("{}: exact resume is implemented for the pixel agents; {} runs start afresh", dir.display(), cfg.agent)));
+                }
                 let latest = ifactor_cip::train::checkpoint::latest(dir)?;
                 let steps = ifactor_cip::train::checkpoint::read_state(&latest)?["env_steps"].as_u64().unwrap_or(0);
                 let mut run = RunDir::resume(dir, steps)?;
@@ -201,7 +223,11 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 let cfg = Config::load(config.as_deref().expect("clap requires --config without --resume"), &set)?;
                 let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
-                ifactor_cip::train::pixel_run::train(&cfg, &mut run, false)?;
+                if ifactor_cip::config::is_state_agent(&cfg.agent) {
+                    ifactor_cip::train::state_run::train(&cfg, &mut run)?;
+                } else {
+                    ifactor_cip::train::pixel_run::train(&cfg, &mut run, false)?;
+                }
             }
         }
         Command::Eval { run, episodes, video, seed } => {
@@ -261,6 +287,9 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", ifactor_cip::bench::world_model::run(&sizes, steps, rounds, peer)?);
         }
         Command::Bench { what: BenchCommand::Lingam { peer, n, p } } => println!("{}", ifactor_cip::bench::lingam::run(n, &p, peer)?),
+        Command::Bench { what: BenchCommand::Sac { peer, state, action, hidden, batch, steps, rounds } } => {
+            println!("{}", ifactor_cip::bench::sac::SacBench { state, action, hidden, batch, steps, rounds, peer }.run()?)
+        }
         Command::Bench { what: BenchCommand::Gemm { n } } => println!("{}", ifactor_cip::bench::gemm::run(n)),
     }
     Ok(())
@@ -278,6 +307,7 @@ fn main() -> ExitCode {
         default_hook(info);
     }));
     ifactor_cip::alloc::keep_freed_memory();
+    ifactor_cip::threads::serial_elementwise();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

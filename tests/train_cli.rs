@@ -129,6 +129,8 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     let out = train_agent(&whole).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("random policy: return"));
+    let still = image::open(whole.join("plots/eval_episode.png")).unwrap();
+    assert!(still.width() > 8 * 128 && still.height() > 5 * 128, "frames, reconstruction and four blocks, 8 steps");
 
     let mut child = train_agent(&killed).stdout(std::process::Stdio::null()).spawn().unwrap();
     let start = std::time::Instant::now();

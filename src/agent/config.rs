@@ -81,3 +81,28 @@ impl ActorCriticConfig {
         Ok(())
     }
 }
+
+/// SAC settings of state mode (DESIGN 5.2; the CIP paper's hyperparameter table): keys
+/// under `[sac]`. Batch, replay size and random start steps are `train.batch`,
+/// `train.replay_capacity` and `train.prefill`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SacConfig {
+    pub lr: f64,
+    pub gamma: f64,
+    /// Polyak rate of the target critics, moved every `target_every` updates.
+    pub tau: f64,
+    pub target_every: usize,
+    /// Hidden layers of the actor, the critics and the inverse model.
+    pub hidden: Vec<usize>,
+    /// Entropy temperature alpha, or its starting value with `auto_alpha`.
+    pub alpha: f64,
+    /// Tune alpha towards the target entropy -|A| (Haarnoja et al. 2018b).
+    pub auto_alpha: bool,
+}
+
+impl Default for SacConfig {
+    fn default() -> Self {
+        SacConfig { lr: 3e-4, gamma: 0.99, tau: 0.005, target_every: 2, hidden: vec![512, 512], alpha: 0.2, auto_alpha: false }
+    }
+}

@@ -5,4 +5,5 @@ pub mod config;
 pub mod online;
 pub mod policy;
 pub mod returns;
+pub mod sac;
 pub mod value;

@@ -6,6 +6,7 @@ pub mod encdec;
 pub mod env;
 pub mod gemm;
 pub mod lingam;
+pub mod sac;
 pub mod world_model;
 
 use std::path::PathBuf;

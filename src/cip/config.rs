@@ -25,6 +25,9 @@ pub struct CipConfig {
     pub alpha: f64,
     /// The actor and value read s^r only ("w/i Cs" in the CIP appendix).
     pub mask_instead: bool,
+    /// State mode: weigh entropy and empowerment by the causal action weights (Eq. 6-8);
+    /// `false` sets every weight to 1.
+    pub causal_weights: bool,
     /// What the inverse dynamics model q(a_t | s_t, s_t+1) reads.
     pub inverse_input: InverseInput,
     pub inverse_hidden: Vec<usize>,
@@ -39,6 +42,7 @@ impl Default for CipConfig {
             empowerment: true,
             alpha: 0.2,
             mask_instead: false,
+            causal_weights: true,
             inverse_input: InverseInput::Ar,
             inverse_hidden: vec![256, 256],
             inverse_lr: 3e-4,
@@ -58,5 +62,23 @@ impl CipConfig {
             return Err(("cip.inverse_lr".into(), "must be positive".into()));
         }
         Ok(())
+    }
+}
+
+/// State-mode causal discovery (DESIGN 5.2): keys under `[causal]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CausalConfig {
+    /// Transitions in the local FIFO buffer DirectLiNGAM reads.
+    pub sample_size: usize,
+    /// Env steps between two discoveries.
+    pub interval: usize,
+    /// State dimension i is uncontrollable (swapped) when |B[r, s_i]| < theta (Eq. 5).
+    pub theta: f64,
+}
+
+impl Default for CausalConfig {
+    fn default() -> Self {
+        CausalConfig { sample_size: 10_000, interval: 10_000, theta: 0.01 }
     }
 }

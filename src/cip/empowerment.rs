@@ -42,6 +42,12 @@ impl InverseDynamics {
         self.q.log_prob(&Tensor::cat(&[s, s_next], D::Minus1)?, a)
     }
 
+    /// log q(a_i | s, s') per action dimension (N, A), for the causally weighted
+    /// empowerment of state mode (Eq. 7).
+    pub fn log_prob_dims(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
+        self.q.log_prob_dims(&Tensor::cat(&[s, s_next], D::Minus1)?, a)
+    }
+
     /// The maximum-likelihood loss on (detached) real transitions.
     pub fn loss(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
         self.log_prob(&s.detach(), &s_next.detach(), &a.detach())?.mean(0)?.neg()

@@ -23,7 +23,10 @@ use crate::world_model::rssm::State;
 /// What acts during an evaluation.
 pub enum Policy<'a> {
     Random,
+    /// A pixel agent: the world model's filter and the actor.
     Agent { wm: &'a WorldModel, ac: &'a ActorCritic },
+    /// A state-vector agent.
+    Sac(&'a crate::agent::sac::Sac),
 }
 
 /// Copy 0's first episode: the frames and the posterior state after each.
@@ -62,7 +65,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
     let mut noise = Noise::new(seed);
     let mut filter = match policy {
         Policy::Agent { wm, .. } => Some(OnlineFilter::new(wm, n, &device)?),
-        Policy::Random => None,
+        Policy::Random | Policy::Sac(_) => None,
     };
     while quota.iter().any(|&q| q > 0) {
         let actions = match (policy, filter.as_mut()) {
@@ -76,6 +79,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
                 f.record_action(&a);
                 a
             }
+            (Policy::Sac(sac), _) => sac.act(&obs, None)?,
             _ => {
                 if let Some(rec) = recording.as_mut().filter(|r| !r.done) {
                     rec.frames.push(obs.get(0)?);
@@ -105,10 +109,9 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
 }
 
 impl Recording {
-    /// A GIF: per step, the frame, the reconstruction, and each block's reconstruction.
-    pub fn write_gif(&self, wm: Option<&WorldModel>, path: &Path) -> Result<()> {
-        let real: Vec<RgbImage> = self.frames.iter().map(|f| frame_image(f)).collect::<Result<_>>()?;
-        let mut rows: Vec<Vec<RgbImage>> = vec![real];
+    /// Rows of frames: the episode, its reconstruction, and each block's reconstruction.
+    fn rows(&self, wm: Option<&WorldModel>) -> Result<Vec<Vec<RgbImage>>> {
+        let mut rows: Vec<Vec<RgbImage>> = vec![self.frames.iter().map(frame_image).collect::<Result<_>>()?];
         if let (Some(wm), false) = (wm, self.states.is_empty()) {
             let states = &self.states[..self.states.len().min(self.frames.len())];
             rows.push(plots::to_images(&wm.reconstruct(states)?)?);
@@ -117,8 +120,23 @@ impl Recording {
             }
         }
         let steps = rows.iter().map(Vec::len).min().unwrap_or(0);
-        let frames: Vec<RgbImage> = (0..steps).map(|t| plots::grid(&[rows.iter().map(|r| r[t].clone()).collect()])).collect::<Result<_>>()?;
+        rows.iter_mut().for_each(|r| r.truncate(steps));
+        Ok(rows)
+    }
+
+    /// A GIF: per step, the frame, the reconstruction, and each block's reconstruction.
+    pub fn write_gif(&self, wm: Option<&WorldModel>, path: &Path) -> Result<()> {
+        let rows = self.rows(wm)?;
+        let frames: Vec<RgbImage> = (0..rows[0].len()).map(|t| plots::grid(&[rows.iter().map(|r| r[t].clone()).collect()])).collect::<Result<_>>()?;
         plots::gif(path, &frames, 50)
+    }
+
+    /// Eight evenly spaced steps as a still: one column per step, the GIF's panels as rows.
+    pub fn strip(&self, wm: Option<&WorldModel>) -> Result<RgbImage> {
+        let rows = self.rows(wm)?;
+        let len = rows[0].len();
+        let pick: Vec<usize> = (0..8.min(len)).map(|i| i * len.saturating_sub(1) / 7.max(1)).collect();
+        plots::grid(&rows.iter().map(|r| pick.iter().map(|&t| r[t].clone()).collect()).collect::<Vec<_>>())
     }
 }
 

@@ -10,6 +10,8 @@ pub mod probe_run;
 pub mod replay;
 pub mod run_dir;
 pub mod signals;
+pub mod state_run;
 pub mod tensorboard;
+pub mod transitions;
 pub mod evaluate;
 pub mod pixel_run;

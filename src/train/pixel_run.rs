@@ -361,6 +361,7 @@ impl<'a> PixelRun<'a> {
                 let dir = run.path.join("videos");
                 std::fs::create_dir_all(&dir).map_err(|err| Error::io(&dir, err))?;
                 rec.write_gif(Some(&self.learner.wm.model), &dir.join(format!("eval_{steps:010}.gif")))?;
+                run.log_image("eval_episode", steps, &rec.strip(Some(&self.learner.wm.model))?)?;
             }
         }
         self.checkpoint(run)?;

@@ -102,6 +102,16 @@ impl RunDir {
         self.plot()
     }
 
+    /// An image in `plots/<name>.png` and in TensorBoard under `name` at `step`.
+    pub fn log_image(&mut self, name: &str, step: u64, image: &image::RgbImage) -> Result<()> {
+        let dir = self.path.join("plots");
+        fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        let mut png = Vec::new();
+        image.write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png).map_err(|e| Error::Msg(format!("{name}: {e}")))?;
+        write_atomic(&dir.join(format!("{name}.png")), &png)?;
+        self.events.write(step as i64, &[(name, Summary::Png { width: image.width(), height: image.height(), png: &png })])
+    }
+
     /// `plots/learning_curves.png`: every logged quantity against env steps.
     fn plot(&self) -> Result<()> {
         let dir = self.path.join("plots");

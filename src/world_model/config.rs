@@ -75,6 +75,9 @@ pub struct WorldModelConfig {
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
     pub continuation: bool,
+    /// Weight of the continuation loss (Dreamer v2 uses 5 on Atari: terminal steps are rare,
+    /// and the agent learns what ends an episode from this head alone).
+    pub cont_scale: f64,
     /// Frames per update that train the per-block visualisation decoders (0: none).
     pub vis_frames: usize,
     pub pixels: PixelConfig,
@@ -100,6 +103,7 @@ impl Default for WorldModelConfig {
             lambda_r: 0.1,
             min_std: 0.1,
             continuation: false,
+            cont_scale: 1.0,
             vis_frames: 64,
             pixels: PixelConfig::default(),
             lr: 6e-4,

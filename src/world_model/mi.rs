@@ -47,23 +47,33 @@ impl Conditional {
 
     /// log q(y | x) for each row, shape (N,).
     pub fn log_prob(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        self.log_prob_dims(x, y)?.sum(D::Minus1)
+    }
+
+    /// The terms of log q(y | x) per dimension of y (N, D): a Gaussian's per-dimension
+    /// densities, or a categorical's log-probability masked by the one-hot y.
+    pub fn log_prob_dims(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let out = self.net.forward(x)?;
         match self.target {
             Target::Gaussian(d) => {
                 let mean = out.narrow(D::Minus1, 0, d)?;
                 let std = (softplus(&out.narrow(D::Minus1, d, d)?)? + 1e-3)?;
-                gaussian_log_prob(y, &mean, &std)
+                gaussian_log_prob_dims(y, &mean, &std)
             }
-            Target::Categorical(_) => (log_softmax(&out)? * y)?.sum(D::Minus1),
+            Target::Categorical(_) => log_softmax(&out)? * y,
         }
     }
 }
 
 /// log N(y; mean, diag(std^2)), summed over the last dimension.
 pub fn gaussian_log_prob(y: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
+    gaussian_log_prob_dims(y, mean, std)?.sum(D::Minus1)
+}
+
+/// log N(y_i; mean_i, std_i^2) for each dimension i.
+pub fn gaussian_log_prob_dims(y: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
     let z = ((y - mean)? / std)?;
-    let per_dim = ((z.sqr()? * -0.5)? - std.log()?)? - 0.5 * (2.0 * std::f64::consts::PI).ln();
-    per_dim?.sum(D::Minus1)
+    ((z.sqr()? * -0.5)? - std.log()?)? - 0.5 * (2.0 * std::f64::consts::PI).ln()
 }
 
 /// The maximum-likelihood loss that fits q, with x and y detached: -E[log q(y|x)].

@@ -154,7 +154,7 @@ impl WorldModel {
             let logits = cont_head.forward(&sr)?.squeeze(1)?;
             // Binary cross-entropy with logits: softplus(l) - y l.
             let bce = (crate::nn::softplus(&logits)? - (&target * &logits)?)?.mean_all()?;
-            total = (total + &bce)?;
+            total = (total + (&bce * self.cfg.cont_scale)?)?;
             m.insert("cont".into(), bce.to_scalar()?);
         }
         for (j, &blk) in self.rssm.active.iter().enumerate() {

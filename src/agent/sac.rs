@@ -1,0 +1,215 @@
+//! SAC and CIP-SAC on state vectors (DESIGN 5.2; CIP Algorithm 1, Eq. 5-9).
+//!
+//! With the causal structure of [`crate::cip::causal`] (weights w, uncontrollable set U):
+//!
+//! - a fraction `cip.aug_ratio` of each batch is counterfactual: paired transitions swap
+//!   (s_i, s'_i) for i in U (Eq. 5);
+//! - critic target: r + gamma c (min Q'(s', a') - alpha sum_i w_i log pi(a'_i | s')), a' ~ pi(s');
+//! - actor: maximise min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)),
+//!   a ~ pi(s), (s, s') the replayed transition (Eq. 7-9);
+//! - q(a | s, s'), a Gaussian MLP, is fitted by maximum likelihood on the replayed
+//!   transitions.
+//!
+//! Plain `sac` is the same with w = 1, no swaps and no empowerment term: the actor maximises
+//! min Q - alpha log pi. The per-dimension log-probabilities include each dimension's tanh
+//! correction, so with w = 1 the weighted entropy is SAC's.
+
+use std::collections::BTreeMap;
+
+use candle_core::{Device, Module, Tensor, Var, D};
+
+use super::config::SacConfig;
+use super::policy::TanhNormal;
+use crate::cip::augment::partners;
+use crate::cip::causal::{swap_dims, CausalStructure};
+use crate::cip::config::CipConfig;
+use crate::cip::empowerment::InverseDynamics;
+use crate::error::Result;
+use crate::nn::{Act, Mlp};
+use crate::train::noise::Noise;
+use crate::train::optim::{Adam, AdamConfig};
+use crate::train::params::Params;
+use crate::train::transitions::Transitions;
+use crate::world_model::mi::Target;
+
+/// -sum_i w_i log pi(a_i | s): the causally weighted entropy estimate (Eq. 7), from
+/// per-dimension log-probabilities (B, A) and weights (A,).
+pub fn weighted_entropy(log_pi_dims: &Tensor, weights: &Tensor) -> Result<Tensor> {
+    Ok(log_pi_dims.broadcast_mul(weights)?.sum(D::Minus1)?.neg()?)
+}
+
+/// Twin Q networks Q(s, a).
+struct Critics {
+    q: [Mlp; 2],
+}
+
+impl Critics {
+    fn new(params: &Params, device: &Device, input: usize, hidden: &[usize]) -> Result<Self> {
+        let vb = params.builder(device);
+        Ok(Critics { q: [Mlp::new(vb.pp("q1"), input, hidden, 1, Act::Relu)?, Mlp::new(vb.pp("q2"), input, hidden, 1, Act::Relu)?] })
+    }
+
+    /// Q1 and Q2 of (s, a), each (B,).
+    fn both(&self, s: &Tensor, a: &Tensor) -> Result<[Tensor; 2]> {
+        let x = Tensor::cat(&[s, a], D::Minus1)?;
+        Ok([self.q[0].forward(&x)?.squeeze(1)?, self.q[1].forward(&x)?.squeeze(1)?])
+    }
+
+    fn min(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let [a1, a2] = self.both(s, a)?;
+        Ok(a1.minimum(&a2)?)
+    }
+}
+
+pub struct Sac {
+    pub cfg: SacConfig,
+    /// The CIP settings for `cip_sac`; None for plain SAC.
+    pub cip: Option<CipConfig>,
+    pub actor: TanhNormal,
+    critics: Critics,
+    targets: Critics,
+    pub inverse: Option<InverseDynamics>,
+    pub actor_params: Params,
+    pub critic_params: Params,
+    pub target_params: Params,
+    pub inverse_params: Params,
+    log_alpha: Var,
+    pub actor_opt: Adam,
+    pub critic_opt: Adam,
+    pub inverse_opt: Option<Adam>,
+    pub alpha_opt: Option<Adam>,
+    pub updates: u64,
+}
+
+impl Sac {
+    pub fn new(cfg: &SacConfig, cip: Option<&CipConfig>, state_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Result<Self> {
+        let actor_params = Params::new(seed ^ 0x5ac0);
+        let actor = TanhNormal::new(actor_params.builder(device).pp("actor"), state_dim, &cfg.hidden, action_dim, 1e-4)?;
+        let critic_params = Params::new(seed ^ 0x5ac1);
+        let critics = Critics::new(&critic_params, device, state_dim + action_dim, &cfg.hidden)?;
+        let target_params = Params::new(seed ^ 0x5ac1);
+        let targets = Critics::new(&target_params, device, state_dim + action_dim, &cfg.hidden)?;
+        let inverse_params = Params::new(seed ^ 0x5ac2);
+        let inverse = match cip {
+            Some(c) if c.empowerment => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden)?),
+            _ => None,
+        };
+        let adam = AdamConfig { lr: cfg.lr, ..Default::default() };
+        let actor_opt = Adam::new(actor_params.vars(), adam.clone())?;
+        let critic_opt = Adam::new(critic_params.vars(), adam.clone())?;
+        let inverse_opt = if inverse.is_some() { Some(Adam::new(inverse_params.vars(), adam.clone())?) } else { None };
+        let log_alpha = Var::from_tensor(&Tensor::new(&[cfg.alpha.ln() as f32], device)?)?;
+        let alpha_opt = if cfg.auto_alpha { Some(Adam::new(vec![("log_alpha".into(), log_alpha.clone())], adam)?) } else { None };
+        Ok(Sac { cfg: cfg.clone(), cip: cip.cloned(), actor, critics, targets, inverse, actor_params, critic_params, target_params, inverse_params, log_alpha, actor_opt, critic_opt, inverse_opt, alpha_opt, updates: 0 })
+    }
+
+    pub fn alpha(&self) -> Result<f64> {
+        Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64)
+    }
+
+    /// The weights (A,) the entropy and empowerment use: causal ones, or all 1.
+    fn weights(&self, causal: &CausalStructure, device: &Device) -> Result<Tensor> {
+        let on = self.cip.as_ref().is_some_and(|c| c.causal_weights);
+        let w: Vec<f32> = if on { causal.weights.clone() } else { vec![1.0; causal.weights.len()] };
+        Ok(Tensor::from_vec(w, causal.weights.len(), device)?)
+    }
+
+    /// The batch with `cip.aug_ratio` of its rows made counterfactual (Eq. 5).
+    fn augment(&self, batch: &Transitions, causal: &CausalStructure, noise: &mut Noise) -> Result<Transitions> {
+        let Some(c) = self.cip.as_ref().filter(|c| c.augment && c.aug_ratio > 0.0 && !causal.uncontrollable.is_empty()) else {
+            return Ok(batch.clone());
+        };
+        let partner = partners(batch.s.dim(0)?, c.aug_ratio, &mut noise.rng);
+        let (s, s_next) = swap_dims(&batch.s, &batch.s_next, &partner, &causal.uncontrollable)?;
+        Ok(Transitions { s, s_next, ..batch.clone() })
+    }
+
+    /// One update of the critics, the actor, the inverse model (and alpha); the targets move
+    /// every `sac.target_every` updates.
+    pub fn update(&mut self, batch: &Transitions, causal: &CausalStructure, noise: &mut Noise) -> Result<BTreeMap<String, f32>> {
+        let mut m = BTreeMap::new();
+        let device = batch.s.device().clone();
+        let w = self.weights(causal, &device)?;
+        let alpha = self.alpha()?;
+        let b = self.augment(batch, causal, noise)?;
+
+        // Critic target: r + gamma c (min Q'(s', a') - alpha sum_i w_i log pi(a'_i | s')).
+        let next = self.actor.sample(&b.s_next, noise)?;
+        let soft = (self.targets.min(&b.s_next, &next.action)? + (weighted_entropy(next.log_prob_dims.as_ref().expect("tanh-Normal"), &w)? * alpha)?)?;
+        let target = (&b.r + ((&b.cont * self.cfg.gamma)? * soft)?)?.detach();
+        let [q1, q2] = self.critics.both(&b.s, &b.a)?;
+        let critic_loss = (((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)? * 0.5)?;
+        self.critic_opt.step(&critic_loss.backward()?)?;
+
+        // Actor: min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)).
+        let now = self.actor.sample(&b.s, noise)?;
+        let log_pi = now.log_prob_dims.as_ref().expect("tanh-Normal");
+        let bonus = match &self.inverse {
+            Some(q) => {
+                let log_q = q.log_prob_dims(&b.s, &b.s_next, &now.action)?;
+                let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
+                m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
+                e
+            }
+            None => weighted_entropy(log_pi, &w)?,
+        };
+        let actor_loss = (self.critics.min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
+        self.actor_opt.step(&actor_loss.backward()?)?;
+        let entropy = weighted_entropy(log_pi, &w.ones_like()?)?.mean_all()?;
+
+        if let Some(opt) = self.alpha_opt.as_mut() {
+            // J(alpha) = E[-alpha (log pi + target entropy)] = alpha (H - target), target -|A|.
+            let target_entropy = -(w.dim(0)? as f64);
+            let gap = (entropy.detach() - target_entropy)?;
+            let loss = (self.log_alpha.as_tensor().exp()?.squeeze(0)? * gap)?;
+            opt.step(&loss.backward()?)?;
+        }
+        if let (Some(q), Some(opt)) = (&self.inverse, self.inverse_opt.as_mut()) {
+            let loss = q.loss(&batch.s, &batch.s_next, &batch.a)?;
+            m.insert("inverse_loss".into(), loss.to_scalar()?);
+            opt.step(&loss.backward()?)?;
+        }
+        self.updates += 1;
+        if self.updates % self.cfg.target_every as u64 == 0 {
+            let tau = self.cfg.tau;
+            for ((_, online), (_, target)) in self.critic_params.vars().iter().zip(self.target_params.vars()) {
+                target.set(&((target.as_tensor() * (1.0 - tau))? + (online.as_tensor() * tau)?)?)?;
+            }
+        }
+        m.insert("critic_loss".into(), critic_loss.to_scalar()?);
+        m.insert("actor_loss".into(), actor_loss.to_scalar()?);
+        m.insert("q".into(), q1.mean_all()?.to_scalar()?);
+        m.insert("entropy".into(), entropy.to_scalar()?);
+        m.insert("alpha".into(), alpha as f32);
+        Ok(m)
+    }
+
+    /// Actions for states (n, S): sampled (`explore`) or the mode tanh(mean).
+    pub fn act(&self, s: &Tensor, explore: Option<&mut Noise>) -> Result<Tensor> {
+        Ok(match explore {
+            Some(noise) => self.actor.sample(s, noise)?.action.detach(),
+            None => self.actor.mode(s)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::DType;
+
+    #[test]
+    fn with_all_weights_one_the_weighted_entropy_is_sacs() {
+        let params = Params::new(0);
+        let pi = TanhNormal::new(params.builder(&Device::Cpu), 3, &[8], 2, 1e-4).unwrap();
+        let mut noise = Noise::new(1);
+        let s = noise.normal(&(5, 3).into(), &Device::Cpu).unwrap();
+        let sample = pi.sample(&s, &mut noise).unwrap();
+        let ones = Tensor::ones(2, DType::F32, &Device::Cpu).unwrap();
+        let weighted = weighted_entropy(sample.log_prob_dims.as_ref().unwrap(), &ones).unwrap().to_vec1::<f32>().unwrap();
+        let sac = sample.log_prob.neg().unwrap().to_vec1::<f32>().unwrap();
+        for (a, b) in weighted.iter().zip(&sac) {
+            assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+        }
+    }
+}

@@ -1,0 +1,184 @@
+//! `cip train` in state mode (DESIGN 5.2; CIP Algorithm 1): `train.prefill` uniformly
+//! random steps, then SAC with one update per `train.update_every / train.updates` env
+//! steps; for `cip_sac`, DirectLiNGAM every `causal.interval` env steps on the local buffer
+//! of the last `causal.sample_size` transitions, whose weights and uncontrollable set are
+//! printed and logged. Evaluation uses the actor's mode on env copies of their own.
+//!
+//! Checkpoints hold the weights and optimiser moments (for `cip eval`-style inspection and
+//! warm starts); exact `--resume` is a pixel-mode feature so far.
+
+use std::collections::VecDeque;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+
+use crate::agent::sac::Sac;
+use crate::cip::causal::CausalStructure;
+use crate::config::Config;
+use crate::env::python::PyVecEnv;
+use crate::env::{ActionSpace, VecEnv};
+use crate::error::{Error, Result};
+use crate::train::checkpoint::{self, weights};
+use crate::train::evaluate::{evaluate, Policy};
+use crate::train::noise::Noise;
+use crate::train::pixel_run::Seeds;
+use crate::train::run_dir::{Row, RunDir};
+use crate::train::transitions::TransitionReplay;
+
+/// [s, a, r] rows of the local causal buffer, as DirectLiNGAM's columns.
+fn columns(buffer: &VecDeque<Vec<f32>>) -> Vec<Vec<f64>> {
+    let width = buffer.front().map_or(0, Vec::len);
+    (0..width).map(|j| buffer.iter().map(|row| row[j] as f64).collect()).collect()
+}
+
+fn save(run: &RunDir, cfg: &Config, sac: &Sac, env_steps: u64) -> Result<()> {
+    let mut files = vec![("actor", weights(&sac.actor_params)), ("critics", weights(&sac.critic_params)), ("critic_targets", weights(&sac.target_params)), ("actor_adam", sac.actor_opt.state()?), ("critics_adam", sac.critic_opt.state()?)];
+    if let Some(opt) = &sac.inverse_opt {
+        files.extend([("inverse", weights(&sac.inverse_params)), ("inverse_adam", opt.state()?)]);
+    }
+    let state = json!({"env_steps": env_steps, "updates": sac.updates, "name": cfg.name, "agent": cfg.agent});
+    checkpoint::save(&run.path, env_steps, &files, &state, cfg.train.keep_checkpoints)?;
+    Ok(())
+}
+
+pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
+    let seeds = Seeds::new(cfg.seed);
+    let mut env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
+    let spec = env.spec().clone();
+    let ActionSpace::Box { low, high } = &spec.action else {
+        return Err(Error::config("env.task", format!("{} has discrete actions; sac and cip_sac need a box", spec.task)));
+    };
+    if spec.is_pixels() || spec.obs_shape.len() != 1 {
+        return Err(Error::config("env.task", format!("{} has pixel observations; sac and cip_sac take state vectors (dmc_state/, gym/, metaworld/)", spec.task)));
+    }
+    if low.iter().chain(high).any(|&v| v.abs() != 1.0) {
+        return Err(Error::config("env.task", format!("{}: actions must lie in [-1, 1] (the tanh actor's range), got [{low:?}, {high:?}]", spec.task)));
+    }
+    let (n, s_dim, a_dim) = (cfg.env.num_envs, spec.obs_shape[0], low.len());
+    let device = Device::Cpu;
+    let cip = (cfg.agent == "cip_sac").then_some(&cfg.cip);
+    let mut sac = Sac::new(&cfg.sac, cip, s_dim, a_dim, seeds.init, &device)?;
+    let mut eval_env = PyVecEnv::new(&cfg.env.task, cfg.eval.episodes.min(n), &cfg.env_options()?)?;
+    let mut replay = TransitionReplay::new(s_dim, a_dim, cfg.train.replay_capacity);
+    let mut local: VecDeque<Vec<f32>> = VecDeque::with_capacity(cfg.causal.sample_size);
+    let mut causal = CausalStructure::neutral(s_dim, a_dim);
+    let (mut action_rng, mut replay_rng) = (ChaCha8Rng::seed_from_u64(seeds.actions), ChaCha8Rng::seed_from_u64(seeds.replay));
+    let mut noise = Noise::new(seeds.noise);
+    let t = &cfg.train;
+    let (mut obs, _) = env.reset(Some(seeds.env))?;
+    let (mut env_steps, mut next_update, mut next_log, mut next_eval, mut next_causal, mut next_checkpoint) =
+        (0u64, t.prefill as u64, t.log_every as u64, cfg.eval.every.max(1) as u64, cfg.causal.interval as u64, t.checkpoint_every as u64);
+    let (mut running, mut finished) = (vec![0f64; n], Vec::new());
+    let mut row = Row::new();
+    let mut metric_rows = 0usize;
+    let start = Instant::now();
+    println!("run directory: {}", run.path.display());
+    if cfg.eval.random_baseline {
+        let random = evaluate(&mut eval_env, &Policy::Random, cfg.eval.episodes, seeds.eval_env, false)?;
+        let (mean, std) = random.mean_std();
+        println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+        row.insert("random_return".into(), mean);
+    }
+    crate::train::signals::install();
+    while env_steps < t.env_steps as u64 {
+        if crate::train::signals::stop_requested() {
+            save(run, cfg, &sac, env_steps)?;
+            println!("stopped by a signal at {env_steps} env steps; checkpoint written");
+            return Ok(());
+        }
+        let actions = if env_steps < t.prefill as u64 {
+            use rand::Rng;
+            Tensor::from_vec((0..n * a_dim).map(|_| action_rng.random_range(-1.0f32..=1.0)).collect::<Vec<_>>(), (n, a_dim), &device)?
+        } else {
+            sac.act(&obs, Some(&mut noise))?
+        };
+        let out = env.step(&actions)?;
+        let (s, a, s_next) = (obs.to_vec2::<f32>()?, actions.to_vec2::<f32>()?, out.obs.to_vec2::<f32>()?);
+        for i in 0..n {
+            let done = out.terminated[i] || out.truncated[i];
+            let last = match &out.final_obs[i] {
+                Some(f) if done => f.to_vec1::<f32>()?,
+                _ => s_next[i].clone(),
+            };
+            replay.push(&s[i], &a[i], out.reward[i], &last, out.terminated[i]);
+            if local.len() == cfg.causal.sample_size {
+                local.pop_front();
+            }
+            local.push_back(s[i].iter().chain(&a[i]).copied().chain(std::iter::once(out.reward[i])).collect());
+            running[i] += out.reward[i] as f64;
+            if done {
+                finished.push(std::mem::take(&mut running[i]));
+            }
+        }
+        obs = out.obs;
+        env_steps += (n * spec.action_repeat) as u64;
+
+        if cip.is_some() && env_steps >= next_causal && local.len() > s_dim + a_dim + 1 {
+            next_causal += cfg.causal.interval as u64;
+            let found = Instant::now();
+            causal = CausalStructure::discover(&columns(&local), s_dim, a_dim, cfg.causal.theta)?;
+            println!(
+                "causal discovery at {env_steps} env steps ({:.2} s): action weights {:?}, |B[r, s]| {:?}, uncontrollable state dims {:?}",
+                found.elapsed().as_secs_f64(),
+                causal.weights.iter().map(|w| (w * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+                causal.m_sr.iter().map(|m| (m * 1000.0).round() / 1000.0).collect::<Vec<_>>(),
+                causal.uncontrollable
+            );
+            for (j, w) in causal.weights.iter().enumerate() {
+                row.insert(format!("causal_weight_{j}"), *w as f64);
+            }
+            row.insert("uncontrollable_dims".into(), causal.uncontrollable.len() as f64);
+        }
+        while env_steps >= next_update && replay.len() >= t.batch {
+            next_update += t.update_every as u64;
+            for _ in 0..t.updates {
+                let batch = replay.sample(t.batch, &mut replay_rng, &device)?;
+                for (k, v) in sac.update(&batch, &causal, &mut noise)? {
+                    let e = row.entry(k).or_default();
+                    *e += v as f64;
+                }
+                metric_rows += 1;
+            }
+        }
+        if env_steps >= next_eval {
+            next_eval += cfg.eval.every.max(1) as u64;
+            let e = evaluate(&mut eval_env, &Policy::Sac(&sac), cfg.eval.episodes, seeds.eval_env, false)?;
+            let (mean, std) = e.mean_std();
+            row.insert("eval_return".into(), mean);
+            row.insert("eval_return_std".into(), std);
+        }
+        if env_steps >= next_log {
+            next_log += t.log_every as u64;
+            for (k, v) in row.iter_mut() {
+                if !k.starts_with("eval") && !k.starts_with("causal") && !k.starts_with("random") && k != "uncontrollable_dims" && metric_rows > 0 {
+                    *v /= metric_rows as f64;
+                }
+            }
+            if !finished.is_empty() {
+                row.insert("return".into(), finished.iter().sum::<f64>() / finished.len() as f64);
+                finished.clear();
+            }
+            row.insert("env_steps".into(), env_steps as f64);
+            row.insert("updates".into(), sac.updates as f64);
+            row.insert("wall_s".into(), start.elapsed().as_secs_f64());
+            let get = |k: &str| row.get(k).map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+            println!("env steps {env_steps:>8}/{} | updates {:>7} | return {} | eval {} | {:.0} steps/s", t.env_steps, sac.updates, get("return"), get("eval_return"), env_steps as f64 / start.elapsed().as_secs_f64());
+            run.log(std::mem::take(&mut row))?;
+            metric_rows = 0;
+        }
+        if env_steps >= next_checkpoint {
+            next_checkpoint += t.checkpoint_every as u64;
+            save(run, cfg, &sac, env_steps)?;
+        }
+    }
+    let e = evaluate(&mut eval_env, &Policy::Sac(&sac), cfg.eval.episodes, seeds.eval_env, false)?;
+    let (mean, std) = e.mean_std();
+    println!("final evaluation: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+    run.log(Row::from([("env_steps".to_string(), env_steps as f64), ("eval_return".to_string(), mean), ("eval_return_std".to_string(), std)]))?;
+    save(run, cfg, &sac, env_steps)?;
+    println!("done: {env_steps} env steps, {} updates in {:.0} s", sac.updates, start.elapsed().as_secs_f64());
+    Ok(())
+}

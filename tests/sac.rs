@@ -1,0 +1,57 @@
+//! SAC and CIP-SAC: the inverse model is trained, and a short real run through the bridge
+//! on dmc_state/cartpole_swingup learns (its evaluation beats the random policy's).
+
+use std::process::Command;
+
+use candle_core::{DType, Device, Tensor};
+use ifactor_cip::agent::config::SacConfig;
+use ifactor_cip::agent::sac::Sac;
+use ifactor_cip::cip::causal::CausalStructure;
+use ifactor_cip::cip::config::CipConfig;
+use ifactor_cip::train::noise::Noise;
+use ifactor_cip::train::transitions::Transitions;
+
+#[test]
+fn cip_sac_trains_its_inverse_model_and_its_losses_stay_finite() {
+    // s' = s + 0.5 [a, a]: the action is recoverable from (s, s').
+    let cfg = SacConfig { hidden: vec![64, 64], ..Default::default() };
+    let mut sac = Sac::new(&cfg, Some(&CipConfig::default()), 4, 2, 0, &Device::Cpu).unwrap();
+    let mut noise = Noise::new(1);
+    let mut causal = CausalStructure::neutral(4, 2);
+    causal.uncontrollable = vec![3];
+    causal.weights = vec![1.5, 0.5];
+    let batch = |noise: &mut Noise| {
+        let s = noise.normal(&(128, 4).into(), &Device::Cpu).unwrap();
+        let a = noise.normal(&(128, 2).into(), &Device::Cpu).unwrap().tanh().unwrap();
+        let s_next = (&s + (Tensor::cat(&[&a, &a], 1).unwrap() * 0.5).unwrap()).unwrap();
+        Transitions { r: s.narrow(1, 0, 1).unwrap().squeeze(1).unwrap(), s, a, s_next, cont: Tensor::ones(128, DType::F32, &Device::Cpu).unwrap() }
+    };
+    let first = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+    let mut last = first.clone();
+    for _ in 0..300 {
+        last = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+        assert!(last.values().all(|v| v.is_finite()), "{last:?}");
+    }
+    assert!(last["inverse_loss"] < first["inverse_loss"] - 1.0, "inverse loss {} -> {}", first["inverse_loss"], last["inverse_loss"]);
+    assert!(last.contains_key("empowerment"));
+}
+
+#[test]
+fn a_short_sac_run_on_cartpole_swingup_beats_the_random_policy() {
+    let dir = std::env::temp_dir().join(format!("cip-sac-{}", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_cip"))
+        .args(["train", "--config", "configs/sac_cartpole_swingup.toml", "--logdir", dir.to_str().unwrap(), "--force"])
+        .args(["--set", "train.env_steps=4000", "--set", "train.prefill=1000", "--set", "train.log_every=1000", "--set", "eval.every=4000"])
+        .args(["--set", "eval.episodes=2", "--set", "causal.interval=2000"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("causal discovery at 2000 env steps"), "{stdout}");
+    let rows: Vec<serde_json::Value> = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let random = rows.iter().find_map(|r| r["random_return"].as_f64()).unwrap();
+    let eval = rows.iter().rev().find_map(|r| r["eval_return"].as_f64()).unwrap();
+    assert!(eval > 2.0 * random + 20.0, "eval return {eval} against random {random}");
+    std::fs::remove_dir_all(dir).ok();
+}
