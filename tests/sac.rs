@@ -40,7 +40,7 @@ fn cip_sac_trains_its_inverse_model_and_its_losses_stay_finite() {
 fn a_short_sac_run_on_cartpole_swingup_beats_the_random_policy() {
     let dir = std::env::temp_dir().join(format!("cip-sac-{}", std::process::id()));
     let out = Command::new(env!("CARGO_BIN_EXE_cip"))
-        .args(["train", "--config", "configs/sac_cartpole_swingup.toml", "--logdir", dir.to_str().unwrap(), "--force"])
+        .args(["train", "--config", "configs/state/cpu_cip_sac_dmc_state_cartpole_swingup.toml", "--logdir", dir.to_str().unwrap(), "--force"])
         .args(["--set", "train.env_steps=4000", "--set", "train.prefill=1000", "--set", "train.log_every=1000", "--set", "eval.every=4000"])
         .args(["--set", "eval.episodes=2", "--set", "causal.interval=2000"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))

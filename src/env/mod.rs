@@ -38,6 +38,19 @@ impl ActionSpace {
     pub fn is_discrete(&self) -> bool {
         matches!(self, ActionSpace::Discrete(_))
     }
+
+    /// Box actions (n, A) in [-1, 1] (a tanh policy's range) mapped affinely onto
+    /// [low, high]; unchanged where the box is [-1, 1] already, and for discrete spaces.
+    pub fn from_unit(&self, a: &Tensor) -> candle_core::Result<Tensor> {
+        match self {
+            ActionSpace::Box { low, high } if low.iter().chain(high).any(|&v| v.abs() != 1.0) => {
+                let lo = Tensor::new(low.as_slice(), a.device())?;
+                let half = Tensor::new(high.iter().zip(low).map(|(h, l)| (h - l) / 2.0).collect::<Vec<f32>>().as_slice(), a.device())?;
+                (a + 1.0)?.broadcast_mul(&half)?.broadcast_add(&lo)
+            }
+            _ => Ok(a.clone()),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -79,7 +79,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
                 f.record_action(&a);
                 a
             }
-            (Policy::Sac(sac), _) => sac.act(&obs, None)?,
+            (Policy::Sac(sac), _) => spec.action.from_unit(&sac.act(&obs, None)?)?,
             _ => {
                 if let Some(rec) = recording.as_mut().filter(|r| !r.done) {
                     rec.frames.push(obs.get(0)?);

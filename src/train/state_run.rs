@@ -2,7 +2,8 @@
 //! random steps, then SAC with one update per `train.update_every / train.updates` env
 //! steps; for `cip_sac`, DirectLiNGAM every `causal.interval` env steps on the local buffer
 //! of the last `causal.sample_size` transitions, whose weights and uncontrollable set are
-//! printed and logged. Evaluation uses the actor's mode on env copies of their own.
+//! printed and logged. Evaluation uses the actor's mode on env copies of their own. The
+//! actor acts in [-1, 1]; boxes with other bounds get the affine map onto them.
 //!
 //! Checkpoints hold the weights and optimiser moments (for `cip eval`-style inspection and
 //! warm starts); exact `--resume` is a pixel-mode feature so far.
@@ -48,14 +49,11 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
     let seeds = Seeds::new(cfg.seed);
     let mut env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
     let spec = env.spec().clone();
-    let ActionSpace::Box { low, high } = &spec.action else {
+    let ActionSpace::Box { low, .. } = &spec.action else {
         return Err(Error::config("env.task", format!("{} has discrete actions; sac and cip_sac need a box", spec.task)));
     };
     if spec.is_pixels() || spec.obs_shape.len() != 1 {
         return Err(Error::config("env.task", format!("{} has pixel observations; sac and cip_sac take state vectors (dmc_state/, gym/, metaworld/)", spec.task)));
-    }
-    if low.iter().chain(high).any(|&v| v.abs() != 1.0) {
-        return Err(Error::config("env.task", format!("{}: actions must lie in [-1, 1] (the tanh actor's range), got [{low:?}, {high:?}]", spec.task)));
     }
     let (n, s_dim, a_dim) = (cfg.env.num_envs, spec.obs_shape[0], low.len());
     let device = Device::Cpu;
@@ -95,7 +93,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         } else {
             sac.act(&obs, Some(&mut noise))?
         };
-        let out = env.step(&actions)?;
+        let out = env.step(&spec.action.from_unit(&actions)?)?;
         let (s, a, s_next) = (obs.to_vec2::<f32>()?, actions.to_vec2::<f32>()?, out.obs.to_vec2::<f32>()?);
         for i in 0..n {
             let done = out.terminated[i] || out.truncated[i];
