@@ -75,6 +75,10 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
         _, path, shape, dtype = conn.recv()
         slots = np.memmap(path, dtype=np.dtype(dtype), mode="r+", shape=tuple(shape))
         conn.send(("ok", None))
+    except ValueError as e:
+        # Bad options and missing videos: the message names the problem; a traceback would bury it.
+        conn.send(("error", f"{type(e).__name__}: {e}"))
+        return
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return

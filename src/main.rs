@@ -208,6 +208,16 @@ fn env_options(sets: &[String]) -> Result<EnvOptions> {
         .collect()
 }
 
+/// Whether this command runs the state-vector agents (which run on one thread: see
+/// `ifactor_cip::threads`).
+fn state_mode(cli: &Cli) -> bool {
+    match &cli.command {
+        Command::Bench { what: BenchCommand::Sac { .. } } => true,
+        Command::Train { config: Some(path), set, resume: false, .. } => Config::load(path, set).is_ok_and(|c| ifactor_cip::config::is_state_agent(&c.agent)),
+        _ => false,
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train { config, set, logdir, force, resume } => {
@@ -223,11 +233,17 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 let cfg = Config::load(config.as_deref().expect("clap requires --config without --resume"), &set)?;
                 let mut run = RunDir::create(&cfg, logdir.as_deref(), force)?;
-                if ifactor_cip::config::is_state_agent(&cfg.agent) {
-                    ifactor_cip::train::state_run::train(&cfg, &mut run)?;
+                let result = if ifactor_cip::config::is_state_agent(&cfg.agent) {
+                    ifactor_cip::train::state_run::train(&cfg, &mut run)
                 } else {
-                    ifactor_cip::train::pixel_run::train(&cfg, &mut run, false)?;
+                    ifactor_cip::train::pixel_run::train(&cfg, &mut run, false)
+                };
+                if result.is_err() && ifactor_cip::train::checkpoint::list(&run.path)?.is_empty() {
+                    // Nothing worth keeping: failing at start (a bad env option, say) must not
+                    // leave a directory that the corrected command then refuses to reuse.
+                    std::fs::remove_dir_all(&run.path).ok();
                 }
+                result?;
             }
         }
         Command::Eval { run, episodes, video, seed } => {
@@ -307,8 +323,9 @@ fn main() -> ExitCode {
         default_hook(info);
     }));
     ifactor_cip::alloc::keep_freed_memory();
-    ifactor_cip::threads::serial_elementwise();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    ifactor_cip::threads::configure(state_mode(&cli));
+    match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e}");

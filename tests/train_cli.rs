@@ -67,7 +67,8 @@ fn bad_input_is_a_clear_error_with_a_nonzero_exit() {
         let stderr = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(1), "{extra:?}: {stderr}");
         assert!(stderr.contains(message), "{extra:?}: {stderr}");
-        assert!(!stderr.contains("panicked") && !stderr.contains("RUST_BACKTRACE"), "{stderr}");
+        assert!(!stderr.contains("panicked") && !stderr.contains("RUST_BACKTRACE") && !stderr.contains("Traceback"), "{stderr}");
+        assert!(!dir.exists(), "{extra:?}: a run that failed at start leaves no directory behind");
     }
     std::fs::remove_dir_all(dir).ok();
 }

@@ -49,9 +49,10 @@ impl SacBench {
     }
 
     pub fn run(&self) -> Result<Value> {
-        let threads = rayon::current_num_threads();
+        // Ours runs on one thread by choice (crate::threads); PyTorch gets every core.
+        let threads = crate::threads::cores();
         let mut rows = Vec::new();
-        println!("{:<8} {:>10} {:>10} {:>8}   (ms per update, S={} A={} hidden {} batch {}, {threads} threads)", "agent", "ours", "torch", "ratio", self.state, self.action, self.hidden, self.batch);
+        println!("{:<8} {:>10} {:>10} {:>8}   (ms per update, S={} A={} hidden {} batch {}, {threads} threads for PyTorch, 1 for ours)", "agent", "ours", "torch", "ratio", self.state, self.action, self.hidden, self.batch);
         for cip in [false, true] {
             let mut args = ["--state", &self.state.to_string(), "--action", &self.action.to_string(), "--hidden", &self.hidden.to_string(), "--batch", &self.batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from).to_vec();
             if cip {

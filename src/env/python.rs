@@ -26,7 +26,8 @@ fn env_error(task: &str, py: Python<'_>, err: PyErr) -> Error {
         .iter()
         .any(|t| err.is_instance(py, t));
     let trace = match err.traceback(py) {
-        Some(tb) if !bad_input && !message.contains("Traceback") => tb.format().unwrap_or_default(),
+        // The vector env's own errors carry the worker's message (and traceback, where it helps).
+        Some(tb) if !bad_input && !message.contains("Traceback") && kind != "EnvError" && kind != "WorkerDied" => tb.format().unwrap_or_default(),
         _ => String::new(),
     };
     let message = if trace.is_empty() { format!("{kind}: {message}") } else { format!("{kind}: {message}\n{}", trace.trim_end()) };

@@ -25,6 +25,9 @@ use crate::world_model::probe::{r2_table, R2Table};
 /// The resolved config of a run directory.
 pub fn run_config(run: &Path) -> Result<Config> {
     let path = run.join("config.toml");
+    if !path.is_file() {
+        return Err(Error::Msg(format!("{}: not a run directory (it has no config.toml; `cip train --logdir` writes one)", run.display())));
+    }
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     let table = toml::from_str(&text).map_err(|e| Error::Config { key: path.display().to_string(), message: e.to_string() })?;
     Config::from_table(table)
