@@ -26,7 +26,7 @@ use super::config::ActorCriticConfig;
 use super::policy::{Actor, Sample};
 use super::returns::lambda_returns;
 use super::value::Value;
-use crate::cip::augment::{partners, swap_blocks, SWAPPED};
+use crate::cip::augment::{counterfactual, partners, swap_blocks, SWAPPED};
 use crate::cip::config::{CipConfig, InverseInput};
 use crate::cip::empowerment::{empowered_reward, empowerment, InverseDynamics};
 use crate::env::ActionSpace;
@@ -225,8 +225,7 @@ impl ActorCritic {
         let sequences = posterior.states[0].h[0].dim(0)?;
         let seq_partner = if self.augments() {
             let ratio = self.cip.as_ref().map_or(0.0, |c| c.aug_ratio);
-            let rows = start.h[0].dim(0)?;
-            start = swap_blocks(rssm, &start, &partners(rows, ratio, &mut noise.rng), SWAPPED)?;
+            start = counterfactual(rssm, &start, ratio, &mut noise.rng)?;
             Some(partners(sequences, ratio, &mut noise.rng))
         } else {
             None
@@ -241,7 +240,12 @@ impl ActorCritic {
             m.insert("empowerment".into(), mean_of(&emp)?.to_scalar()?);
             rewards = rewards.iter().zip(&emp).map(|(r, e)| empowered_reward(r, e, alpha)).collect::<candle_core::Result<_>>()?;
         }
-        let targets: Vec<Tensor> = traj.features.iter().map(|f| self.value.slow(f)).collect::<candle_core::Result<_>>()?;
+        // The value and its target over every imagined state in one pass each: (H + 1) x N.
+        let n = start.h[0].dim(0)?;
+        let features = Tensor::cat(&traj.features, 0)?;
+        let slow = self.value.slow(&features)?.reshape((h + 1, n))?;
+        let targets: Vec<Tensor> = (0..=h).map(|t| slow.get(t)).collect::<candle_core::Result<_>>()?;
+        let predicted = self.value.online(&features.narrow(0, 0, h * n)?.detach())?.reshape((h, n))?;
         let returns = lambda_returns(&rewards, &traj.cont, &targets, self.cfg.gamma, self.cfg.lambda)?;
         // w_t = prod_{k < t} c_k: the chance that step t is still inside the episode.
         let mut weights = vec![traj.cont[0].ones_like()?];
@@ -258,12 +262,10 @@ impl ActorCritic {
         let actor_loss = if self.actor.through_dynamics() {
             ((&ret * &w)?.mean_all()? + ((&entropy * &w)?.mean_all()? * self.cfg.entropy)?)?.neg()?
         } else {
-            let baseline = Tensor::stack(&traj.features[..h].iter().map(|f| self.value.online(&f.detach())).collect::<candle_core::Result<Vec<_>>>()?, 0)?;
-            let advantage = standardise(&(&ret - baseline)?.detach(), &w)?;
+            let advantage = standardise(&(&ret - &predicted)?.detach(), &w)?;
             let score = ((&log_pi * &advantage)? + (&entropy * self.cfg.entropy)?)?;
             (score * &w)?.mean_all()?.neg()?
         };
-        let predicted = Tensor::stack(&traj.features[..h].iter().map(|f| self.value.online(&f.detach())).collect::<candle_core::Result<Vec<_>>>()?, 0)?;
         let value_loss = (((predicted - ret.detach())?.sqr()? * &w)?.mean_all()? * 0.5)?;
         let inverse_loss = self.inverse_loss(rssm, posterior, &prev_actions, seq_partner.as_deref())?;
 

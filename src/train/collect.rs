@@ -33,7 +33,6 @@ pub struct Collector {
     pub env: PyVecEnv,
     /// Current frame of each copy.
     pub obs: Tensor,
-    seed: u64,
     /// Whether each copy's current frame is the first of an episode.
     pub first: Vec<bool>,
     episodes: Vec<u64>,
@@ -54,7 +53,7 @@ impl Collector {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector { env, obs, seed, first: vec![true; n], episodes: vec![0; n], returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
+        Ok(Collector { env, obs, first: vec![true; n], episodes: vec![0; n], returns: vec![0.0; n], finished: Vec::new(), env_steps: 0, faults: 0 })
     }
 
     /// Put every copy of a fresh `env` back where `state` left it: reset it with its
@@ -75,16 +74,11 @@ impl Collector {
             rows.push(frame.unsqueeze(0)?);
         }
         let obs = Tensor::cat(&rows, 0)?;
-        Ok(Collector { env, obs, seed, first: state.first, episodes: state.episodes, returns: state.returns, finished: state.finished, env_steps: state.env_steps, faults: state.faults })
+        Ok(Collector { env, obs, first: state.first, episodes: state.episodes, returns: state.returns, finished: state.finished, env_steps: state.env_steps, faults: state.faults })
     }
 
     pub fn state(&self) -> CollectorState {
         CollectorState { env_steps: self.env_steps, faults: self.faults, episodes: self.episodes.clone(), first: self.first.clone(), returns: self.returns.clone(), finished: self.finished.clone() }
-    }
-
-    /// The seed copy 0 was first reset with.
-    pub fn seed(&self) -> u64 {
-        self.seed
     }
 
     /// Step every copy with `actions` (n, A) and record the transitions. An env that raised

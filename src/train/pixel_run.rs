@@ -20,7 +20,7 @@ use crate::env::python::PyVecEnv;
 use crate::env::{random_action, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::train::checkpoint::{self, weights};
-use crate::train::collect::{Collector, CollectorState};
+use crate::train::collect::Collector;
 use crate::train::evaluate::{evaluate, Evaluation, Policy};
 use crate::train::noise::{rng_from_state, rng_state, Noise};
 use crate::train::replay::SequenceReplay;
@@ -171,46 +171,37 @@ impl<'a> PixelRun<'a> {
         let mut filter = learner.ac.as_ref().map(|_| OnlineFilter::new(&learner.wm.model, n, &device)).transpose()?;
         let t = &cfg.train;
         let eval_every = if cfg.eval.every == 0 { u64::MAX } else { cfg.eval.every as u64 };
-        if !resume {
+        let (replay, collector, counters, [action_rng, replay_rng, noise, act_noise]) = if resume {
+            let dir = checkpoint::latest(&run.path)?;
+            let state = checkpoint::read_state(&dir)?;
+            let field = |k: &str| {
+                state.get(k).cloned().ok_or_else(|| Error::Msg(format!("{}: state.json has no {k}; only the latest checkpoint of a run can be resumed", dir.display())))
+            };
+            let parse_err = |e: serde_json::Error| Error::Msg(format!("{}: {e}", dir.display()));
+            learner.restore_weights(&dir)?;
+            learner.restore_optimisers(&dir)?;
+            let counters: Counters = serde_json::from_value(field("counters")?).map_err(parse_err)?;
+            if let Some(ac) = learner.ac.as_mut() {
+                ac.updates = serde_json::from_value(field("actor_critic_updates")?).map_err(parse_err)?;
+            }
+            learner.wm.non_finite = serde_json::from_value(field("non_finite")?).map_err(parse_err)?;
+            if let Some(f) = filter.as_mut() {
+                f.load(&checkpoint::read(&dir, "filter")?)?;
+            }
+            let step: u64 = serde_json::from_value(field("env_steps")?).map_err(parse_err)?;
+            let replay = SequenceReplay::load(&replay_path(&run.path, step), &spec.obs_shape, spec.action.dim())?;
+            let collector = Collector::resume(env, seeds.env, serde_json::from_value(field("collector")?).map_err(parse_err)?, &replay)?;
+            let rngs = field("rngs")?;
+            let rng = |k: &str| rng_from_state(&rngs[k]);
+            println!("resumed from {} ({} env steps, {} updates)", dir.display(), collector.env_steps, counters.updates);
+            (replay, collector, counters, [rng("actions")?, rng("replay")?, rng("noise")?, rng("act_noise")?])
+        } else {
             let mut replay = SequenceReplay::new(&spec.obs_shape, spec.action.dim(), t.replay_capacity);
             let collector = Collector::new(env, seeds.env, &mut replay)?;
             let counters = Counters { updates: 0, next_update: t.prefill as u64, next_checkpoint: t.checkpoint_every as u64, next_eval: eval_every };
-            return Ok(PixelRun {
-                cfg,
-                learner,
-                replay,
-                collector,
-                filter,
-                eval_env,
-                action_rng: ChaCha8Rng::seed_from_u64(seeds.actions),
-                replay_rng: ChaCha8Rng::seed_from_u64(seeds.replay),
-                noise: Noise::new(seeds.noise),
-                act_noise: Noise::new(seeds.actions ^ 0x5a),
-                counters,
-                seeds,
-                start: Instant::now(),
-            });
-        }
-        let dir = checkpoint::latest(&run.path)?;
-        let state = checkpoint::read_state(&dir)?;
-        let missing = |what: &str| Error::Msg(format!("{}: state.json has no {what}; only the latest checkpoint of a run can be resumed", dir.display()));
-        learner.restore_weights(&dir)?;
-        learner.restore_optimisers(&dir)?;
-        let field = |k: &str| state.get(k).cloned().ok_or_else(|| missing(k));
-        let parse = |k: &str| -> Result<serde_json::Value> { field(k) };
-        let counters: Counters = serde_json::from_value(parse("counters")?).map_err(|e| Error::Msg(format!("{}: {e}", dir.display())))?;
-        if let Some(ac) = learner.ac.as_mut() {
-            ac.updates = parse("actor_critic_updates")?.as_u64().ok_or_else(|| missing("actor_critic_updates"))?;
-        }
-        learner.wm.non_finite = parse("non_finite")?.as_u64().ok_or_else(|| missing("non_finite"))? as usize;
-        if let Some(f) = filter.as_mut() {
-            f.load(&checkpoint::read(&dir, "filter")?)?;
-        }
-        let replay = SequenceReplay::load(&replay_path(&run.path, counters_step(&state)?), &spec.obs_shape, spec.action.dim())?;
-        let collector_state: CollectorState = serde_json::from_value(parse("collector")?).map_err(|e| Error::Msg(format!("{}: {e}", dir.display())))?;
-        let collector = Collector::resume(env, seeds.env, collector_state, &replay)?;
-        let rngs = parse("rngs")?;
-        println!("resumed from {} ({} env steps, {} updates)", dir.display(), collector.env_steps, counters.updates);
+            let rngs = [seeds.actions, seeds.replay, seeds.noise, seeds.actions ^ 0x5a].map(ChaCha8Rng::seed_from_u64);
+            (replay, collector, counters, rngs)
+        };
         Ok(PixelRun {
             cfg,
             learner,
@@ -218,10 +209,10 @@ impl<'a> PixelRun<'a> {
             collector,
             filter,
             eval_env,
-            action_rng: rng_from_state(&rngs["actions"])?,
-            replay_rng: rng_from_state(&rngs["replay"])?,
-            noise: Noise { rng: rng_from_state(&rngs["noise"])? },
-            act_noise: Noise { rng: rng_from_state(&rngs["act_noise"])? },
+            action_rng,
+            replay_rng,
+            noise: Noise { rng: noise },
+            act_noise: Noise { rng: act_noise },
             counters,
             seeds,
             start: Instant::now(),
@@ -266,15 +257,15 @@ impl<'a> PixelRun<'a> {
     /// The actions for the current frames: random during prefill (and for the world model
     /// alone), else the exploring actor on the filtered state.
     fn act(&mut self) -> Result<Tensor> {
-        let spec = self.collector.env.spec().clone();
+        let spec = self.collector.env.spec();
         let n = self.cfg.env.num_envs;
         let prefill = self.collector.env_steps < self.cfg.train.prefill as u64;
         let (Some(ac), Some(f)) = (self.learner.ac.as_ref(), self.filter.as_mut()) else {
-            return random_actions(&spec, n, &mut self.action_rng);
+            return random_actions(spec, n, &mut self.action_rng);
         };
         let wm = &self.learner.wm.model;
         let state = f.observe(wm, &self.collector.obs, &self.collector.first, true, &mut self.act_noise)?;
-        let a = if prefill { random_actions(&spec, n, &mut self.action_rng)? } else { ac.act(&wm.rssm, state, Some((self.cfg.actor_critic.explore, &mut self.act_noise)))? };
+        let a = if prefill { random_actions(spec, n, &mut self.action_rng)? } else { ac.act(&wm.rssm, state, Some((self.cfg.actor_critic.explore, &mut self.act_noise)))? };
         f.record_action(&a);
         Ok(a)
     }
@@ -372,10 +363,6 @@ impl<'a> PixelRun<'a> {
 
 fn replay_path(run: &Path, step: u64) -> PathBuf {
     run.join("checkpoints").join(format!("replay_{step:010}.safetensors"))
-}
-
-fn counters_step(state: &serde_json::Value) -> Result<u64> {
-    state["env_steps"].as_u64().ok_or_else(|| Error::Msg("checkpoint: state.json has no env_steps".into()))
 }
 
 /// `cip train`: a new run in `run`, or (`resume`) the continuation of the one there.

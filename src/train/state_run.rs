@@ -71,6 +71,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         (0u64, t.prefill as u64, t.log_every as u64, cfg.eval.every.max(1) as u64, cfg.causal.interval as u64, t.checkpoint_every as u64);
     let (mut running, mut finished) = (vec![0f64; n], Vec::new());
     let mut row = Row::new();
+    let mut sums = Row::new();
     let mut metric_rows = 0usize;
     let start = Instant::now();
     println!("run directory: {}", run.path.display());
@@ -135,8 +136,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
             for _ in 0..t.updates {
                 let batch = replay.sample(t.batch, &mut replay_rng, &device)?;
                 for (k, v) in sac.update(&batch, &causal, &mut noise)? {
-                    let e = row.entry(k).or_default();
-                    *e += v as f64;
+                    *sums.entry(k).or_default() += v as f64;
                 }
                 metric_rows += 1;
             }
@@ -150,10 +150,9 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         }
         if env_steps >= next_log {
             next_log += t.log_every as u64;
-            for (k, v) in row.iter_mut() {
-                if !k.starts_with("eval") && !k.starts_with("causal") && !k.starts_with("random") && k != "uncontrollable_dims" && metric_rows > 0 {
-                    *v /= metric_rows as f64;
-                }
+            // Update metrics as means over the updates since the last row.
+            for (k, v) in std::mem::take(&mut sums) {
+                row.insert(k, v / metric_rows as f64);
             }
             if !finished.is_empty() {
                 row.insert("return".into(), finished.iter().sum::<f64>() / finished.len() as f64);

@@ -62,14 +62,6 @@ impl TransitionReplay {
         self.written += 1;
     }
 
-    /// The row `i` (0 = oldest still held) as (s, a, r).
-    pub fn row(&self, i: usize) -> (&[f32], &[f32], f32) {
-        let start = if self.written > self.capacity { self.written % self.capacity } else { 0 };
-        let j = (start + i) % self.capacity;
-        let (sd, ad) = (self.state_dim, self.action_dim);
-        (&self.s[j * sd..(j + 1) * sd], &self.a[j * ad..(j + 1) * ad], self.r[j])
-    }
-
     pub fn sample(&self, batch: usize, rng: &mut impl Rng, device: &Device) -> Result<Transitions> {
         let n = self.len();
         let (sd, ad) = (self.state_dim, self.action_dim);
@@ -89,6 +81,16 @@ impl TransitionReplay {
 mod tests {
     use super::*;
     use rand::SeedableRng;
+
+    impl TransitionReplay {
+        /// The row `i` (0 = oldest still held) as (s, a, r).
+        pub fn row(&self, i: usize) -> (&[f32], &[f32], f32) {
+            let start = if self.written > self.capacity { self.written % self.capacity } else { 0 };
+            let j = (start + i) % self.capacity;
+            let (sd, ad) = (self.state_dim, self.action_dim);
+            (&self.s[j * sd..(j + 1) * sd], &self.a[j * ad..(j + 1) * ad], self.r[j])
+        }
+    }
 
     #[test]
     fn the_ring_keeps_the_newest_rows_and_samples_whole_transitions() {
