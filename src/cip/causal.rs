@@ -10,6 +10,7 @@
 
 use candle_core::{Device, Tensor};
 
+use super::config::CausalConfig;
 use super::lingam;
 use crate::error::Result;
 use crate::linalg::std;
@@ -40,14 +41,14 @@ impl CausalStructure {
 
     /// DirectLiNGAM on the columns [s_1..s_S, a_1..a_A, r]. Constant columns (a state
     /// dimension that never moves) take no part in the fit and count as having no effect.
-    pub fn discover(columns: &[Vec<f64>], state_dim: usize, action_dim: usize, theta: f64) -> Result<Self> {
+    pub fn discover(columns: &[Vec<f64>], state_dim: usize, action_dim: usize, cfg: &CausalConfig) -> Result<Self> {
         assert_eq!(columns.len(), state_dim + action_dim + 1, "columns are [s, a, r]");
         let r = state_dim + action_dim;
         let moving: Vec<usize> = (0..columns.len()).filter(|&i| std(&columns[i]) > 1e-8).collect();
         let mut m = vec![0f64; r];
         if moving.contains(&r) {
-            let fit = lingam::fit(&moving.iter().map(|&i| columns[i].clone()).collect::<Vec<_>>());
             let r_row = moving.iter().position(|&i| i == r).expect("the reward column moves");
+            let fit = lingam::fit_with_sink(&moving.iter().map(|&i| columns[i].clone()).collect::<Vec<_>>(), cfg.reward_sink.then_some(r_row));
             for (k, &i) in moving.iter().enumerate() {
                 if i != r {
                     m[i] = fit.adjacency[r_row][k].abs();
@@ -55,7 +56,7 @@ impl CausalStructure {
             }
         }
         let (m_sr, m_ar) = (m[..state_dim].to_vec(), m[state_dim..].to_vec());
-        let mut uncontrollable: Vec<usize> = (0..state_dim).filter(|&i| m_sr[i] < theta).collect();
+        let mut uncontrollable: Vec<usize> = (0..state_dim).filter(|&i| m_sr[i] < cfg.theta).collect();
         if uncontrollable.len() == state_dim {
             // No state dimension reaches the reward (in this fit the reward came out upstream
             // of them, or the effects are nonlinear): swapping all of s would pair unrelated
@@ -114,7 +115,7 @@ mod tests {
                 c.push(v);
             }
         }
-        let c = CausalStructure::discover(&cols, 3, 2, 0.01).unwrap();
+        let c = CausalStructure::discover(&cols, 3, 2, &CausalConfig::default()).unwrap();
         assert!((c.m_sr[0] - 1.5).abs() < 0.05 && c.m_sr[1] < 0.01 && c.m_sr[2] == 0.0, "{:?}", c.m_sr);
         assert_eq!(c.uncontrollable, vec![1, 2]);
         assert!((c.m_ar[0] - 2.0).abs() < 0.05 && (c.m_ar[1] - 0.3).abs() < 0.05, "{:?}", c.m_ar);

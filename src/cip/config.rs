@@ -75,10 +75,14 @@ pub struct CausalConfig {
     pub interval: usize,
     /// State dimension i is uncontrollable (swapped) when |B[r, s_i]| < theta (Eq. 5).
     pub theta: f64,
+    /// Fit with the prior knowledge that the reward causes none of s and a (it comes last
+    /// in the causal order). Without it the order may put r upstream of the state, which
+    /// zeroes B[r, s] and swaps the very dimensions the reward is made of.
+    pub reward_sink: bool,
 }
 
 impl Default for CausalConfig {
     fn default() -> Self {
-        CausalConfig { sample_size: 10_000, interval: 10_000, theta: 0.01 }
+        CausalConfig { sample_size: 10_000, interval: 10_000, theta: 0.01, reward_sink: true }
     }
 }

@@ -91,10 +91,13 @@ fn pair_diff(a: &[f64], b: &[f64], h_a: f64, h_b: f64) -> f64 {
     (h_b + entropy_from(lc1 / n, ug1 / n)) - (h_a + entropy_from(lc2 / n, ug2 / n))
 }
 
-/// The most exogenous of the remaining variables `u` (columns of `x`).
-fn most_exogenous(x: &[Vec<f64>], u: &[usize]) -> usize {
-    if u.len() == 1 {
-        return u[0];
+/// The most exogenous of the remaining variables `u` (columns of `x`), among those that
+/// may come next: a `sink` is a candidate only once it is the last one left (lingam's
+/// strong prior knowledge; the measure still sums over every remaining variable).
+fn most_exogenous(x: &[Vec<f64>], u: &[usize], sink: Option<usize>) -> usize {
+    let candidate = |k: usize| u.len() == 1 || Some(u[k]) != sink;
+    if u.len() == 1 || (u.len() == 2 && sink.is_some_and(|s| u.contains(&s))) {
+        return u[(0..u.len()).find(|&k| candidate(k)).expect("a candidate")];
     }
     let std_cols: Vec<Vec<f64>> = u.iter().map(|&i| standardise(&x[i])).collect();
     let h: Vec<f64> = std_cols.par_iter().map(|c| entropy(c)).collect();
@@ -108,18 +111,21 @@ fn most_exogenous(x: &[Vec<f64>], u: &[usize]) -> usize {
         m[a] += d.min(0.0).powi(2);
         m[b] += (-d).min(0.0).powi(2);
     }
-    // lingam takes argmax(-M): the first minimum.
-    let best = (0..u.len()).fold(0, |best, k| if -m[k] > -m[best] { k } else { best });
-    u[best]
+    // lingam takes argmax(-M) over the candidates: the first minimum.
+    let best = (0..u.len()).filter(|&k| candidate(k)).fold(None, |best: Option<usize>, k| match best {
+        Some(b) if -m[k] <= -m[b] => Some(b),
+        _ => Some(k),
+    });
+    u[best.expect("a candidate")]
 }
 
-/// The causal order of the columns of `x`.
-pub fn causal_order(x: &[Vec<f64>]) -> Vec<usize> {
+/// The causal order of the columns of `x`, with `sink` (if any) last.
+pub fn causal_order(x: &[Vec<f64>], sink: Option<usize>) -> Vec<usize> {
     let mut x = x.to_vec();
     let mut u: Vec<usize> = (0..x.len()).collect();
     let mut order = Vec::with_capacity(x.len());
     while !u.is_empty() {
-        let m = most_exogenous(&x, &u);
+        let m = most_exogenous(&x, &u, sink);
         let xm = x[m].clone();
         u.retain(|&i| i != m);
         let updated: Vec<(usize, Vec<f64>)> = u.par_iter().map(|&i| (i, residual(&x[i], &xm))).collect();
@@ -259,7 +265,13 @@ pub fn check(cols: &[Vec<f64>], names: &[String]) -> Result<()> {
 
 /// DirectLiNGAM on the columns of `cols` (each one variable, all of the same length).
 pub fn fit(cols: &[Vec<f64>]) -> Lingam {
-    let order = causal_order(cols);
+    fit_with_sink(cols, None)
+}
+
+/// DirectLiNGAM with the prior knowledge that column `sink` causes none of the others
+/// (lingam's `make_prior_knowledge(sink_variables=[sink])`): it comes last in the order.
+pub fn fit_with_sink(cols: &[Vec<f64>], sink: Option<usize>) -> Lingam {
+    let order = causal_order(cols, sink);
     let std_cols: Vec<Vec<f64>> = cols.iter().map(|c| standardise(c)).collect();
     let p = cols.len();
     let rows: Vec<(usize, Vec<f64>)> = (1..p)

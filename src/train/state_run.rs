@@ -118,7 +118,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         if cip.is_some() && env_steps >= next_causal && local.len() > s_dim + a_dim + 1 {
             next_causal += cfg.causal.interval as u64;
             let found = Instant::now();
-            causal = CausalStructure::discover(&columns(&local), s_dim, a_dim, cfg.causal.theta)?;
+            causal = CausalStructure::discover(&columns(&local), s_dim, a_dim, &cfg.causal)?;
             println!(
                 "causal discovery at {env_steps} env steps ({:.2} s): action weights {:?}, |B[r, s]| {:?}, uncontrollable state dims {:?}",
                 found.elapsed().as_secs_f64(),
