@@ -61,6 +61,10 @@ pub struct WorldModelConfig {
     pub blocks: PerBlock<BlockSize>,
     /// KL weight and free nats of each block.
     pub kl: PerBlock<KlWeight>,
+    /// KL balancing (DreamerV2, Hafner et al. 2021, Eq. 2): each block's KL term is
+    /// `a KL(sg(q) || p) + (1 - a) KL(q || sg(p))`. The prior is pulled toward the posterior
+    /// faster than the posterior toward the prior; 0.5 is half the plain KL's gradient.
+    pub kl_balance: f64,
     /// Hidden units of the transition, prior and posterior MLPs.
     pub hidden: usize,
     /// Hidden layers of the reward and continuation heads.
@@ -96,6 +100,7 @@ impl Default for WorldModelConfig {
         WorldModelConfig {
             blocks: PerBlock { ar: b(120, 20), nr: b(60, 10), an: b(60, 10), nn: b(120, 20) },
             kl: PerBlock { ar: k(1.0, 3.0), nr: k(0.25, 0.0), an: k(0.25, 0.0), nn: k(0.25, 0.0) },
+            kl_balance: 0.8,
             hidden: 200,
             head_hidden: vec![400, 400],
             estimator_hidden: vec![128, 128],
@@ -134,6 +139,9 @@ impl WorldModelConfig {
         }
         if self.hidden == 0 {
             return Err(("world_model.hidden".into(), "must be positive".into()));
+        }
+        if !(0.0..=1.0).contains(&self.kl_balance) {
+            return Err(("world_model.kl_balance".into(), format!("must be in [0, 1], got {}", self.kl_balance)));
         }
         if self.min_std <= 0.0 {
             return Err(("world_model.min_std".into(), "must be positive".into()));

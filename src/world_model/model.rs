@@ -15,7 +15,7 @@ use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
 use super::mi::{barber_agakov, club, fit_loss, permutation, Conditional, Target};
-use super::rssm::{Rollout, Rssm, State, REWARD_RELEVANT};
+use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
 use crate::train::noise::Noise;
@@ -159,10 +159,10 @@ impl WorldModel {
         }
         for (j, &blk) in self.rssm.active.iter().enumerate() {
             let w = self.cfg.kl.get(blk);
-            let kl = Tensor::stack(&rollout.posteriors.iter().zip(&rollout.priors).map(|(q, p)| q[j].kl(&p[j])).collect::<Result<Vec<_>>>()?, 0)?;
-            let clamped = kl.maximum(w.free_nats)?.mean_all()?;
-            m.insert(format!("kl_{}", BLOCKS[blk]), kl.mean_all()?.to_scalar()?);
-            total = (total + (clamped * w.beta)?)?;
+            let (posts, priors): (Vec<&Dist>, Vec<&Dist>) = rollout.posteriors.iter().zip(&rollout.priors).map(|(q, p)| (&q[j], &p[j])).unzip();
+            let (kl, balanced) = Dist::balanced_kl(&posts, &priors, self.cfg.kl_balance, w.free_nats)?;
+            m.insert(format!("kl_{}", BLOCKS[blk]), kl.to_scalar()?);
+            total = (total + (balanced * w.beta)?)?;
         }
 
         // Mutual-information terms over steps 1..T: s_t-1 is a real posterior there.

@@ -53,6 +53,19 @@ impl Dist {
         (((var_ratio + mahalanobis)? - 1.0)? * 0.5 - (&self.std / &other.std)?.log()?)?.sum(D::Minus1)
     }
 
+    /// The KL loss of a block over steps t, balanced (DreamerV2 Eq. 2) and with free nats
+    /// per sample: `a mean max(KL(sg(q_t) || p_t), f) + (1 - a) mean max(KL(q_t || sg(p_t)), f)`.
+    /// Returns (mean KL, the loss).
+    pub fn balanced_kl(posteriors: &[&Dist], priors: &[&Dist], a: f64, free_nats: f64) -> Result<(Tensor, Tensor)> {
+        let per_step = |f: &dyn Fn(&Dist, &Dist) -> Result<Tensor>| -> Result<Tensor> {
+            Tensor::stack(&posteriors.iter().zip(priors).map(|(q, p)| f(q, p)).collect::<Result<Vec<_>>>()?, 0)
+        };
+        let dynamics = per_step(&|q, p| q.detach().kl(p))?;
+        let representation = per_step(&|q, p| q.kl(&p.detach()))?;
+        let loss = ((dynamics.maximum(free_nats)?.mean_all()? * a)? + (representation.maximum(free_nats)?.mean_all()? * (1.0 - a))?)?;
+        Ok((dynamics.mean_all()?.detach(), loss))
+    }
+
     pub fn detach(&self) -> Dist {
         Dist { mean: self.mean.detach(), std: self.std.detach() }
     }
@@ -255,6 +268,30 @@ mod tests {
         let z = rssm.stoch.iter().map(|&s| noise.normal(&(2, s).into(), &Device::Cpu).unwrap()).collect();
         let action = noise.normal(&(2, 3).into(), &Device::Cpu).unwrap();
         (rssm, State { h, z }, action, noise)
+    }
+
+    #[test]
+    fn balanced_kl_splits_the_plain_kl_gradient_between_prior_and_posterior() {
+        let d = &Device::Cpu;
+        let var = |v: &[f32]| candle_core::Var::from_slice(v, (1, 2), d).unwrap();
+        let (qm, pm) = (var(&[0.3, -0.2]), var(&[-0.4, 0.5]));
+        let std = Tensor::new(&[[0.7f32, 1.3]], d).unwrap();
+        let q = Dist { mean: qm.as_tensor().clone(), std: std.clone() };
+        let p = Dist { mean: pm.as_tensor().clone(), std: (&std * 1.5).unwrap() };
+        let grad = |g: &candle_core::backprop::GradStore, x: &candle_core::Var| g.get(x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let plain = q.kl(&p).unwrap().sum_all().unwrap();
+        let g = plain.backward().unwrap();
+        let (gq, gp) = (grad(&g, &qm), grad(&g, &pm));
+        let (kl, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, 0.0).unwrap();
+        assert!((kl.to_scalar::<f32>().unwrap() - plain.to_scalar::<f32>().unwrap()).abs() < 1e-6);
+        let g = loss.backward().unwrap();
+        let (bq, bp) = (grad(&g, &qm), grad(&g, &pm));
+        for i in 0..2 {
+            assert!((bq[i] - 0.2 * gq[i]).abs() < 1e-6 && (bp[i] - 0.8 * gp[i]).abs() < 1e-6, "{bq:?} {bp:?} {gq:?} {gp:?}");
+        }
+        // Free nats above the KL stop every gradient.
+        let (_, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, 10.0).unwrap();
+        assert!(loss.backward().unwrap().get(&qm).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0));
     }
 
     fn prior_means(rssm: &Rssm, state: &State, action: &Tensor) -> Vec<Vec<u32>> {
