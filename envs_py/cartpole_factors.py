@@ -19,6 +19,9 @@ Reward: ``1 + 0.5 * g`` on every step after which the main pole still stands, 0 
 on which it falls. ``info["factors"]`` holds ``cartpole`` (x, x_dot, theta, theta_dot),
 ``light`` (the last action), ``gauge`` (g), ``distractor`` (the second cartpole's four
 variables) and, with a video, ``background`` (playback position).
+
+With ``action_repeat`` k, one agent step holds the action for k physics steps and returns the
+sum of their rewards; ``max_steps`` still counts physics steps.
 """
 
 from typing import Any, Dict, Optional
@@ -43,6 +46,8 @@ OPTIONS = {
     "video_split": Option("train", ("train", "eval", "all")),
     "gauge_step": Option(0.05, check=non_negative()),
     "max_steps": Option(500, check=positive_int()),
+    # Physics steps per agent step; rewards add up over them, and max_steps counts physics steps.
+    "action_repeat": Option(1, check=positive_int()),
     # For fault-tolerance tests: raise RuntimeError at this step of every episode (0: never).
     "fault_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
     "seed": Option(None),
@@ -99,7 +104,8 @@ class CartpoleFactors:
         self.opts = resolve(name, OPTIONS, kwargs)
         self.action_space = spaces.Discrete(2)
         self.observation_space = spaces.Box(0, 255, (SIZE, SIZE, 3), dtype=np.uint8)
-        self.steps_per_episode = self.opts["max_steps"]
+        self.action_repeat = self.opts["action_repeat"]
+        self.steps_per_episode = -(-self.opts["max_steps"] // self.action_repeat)
         self.rng = np.random.default_rng(self.opts["seed"])
         self.main, self.other = _Cartpole(), _Cartpole()
         self.player = None
@@ -147,17 +153,22 @@ class CartpoleFactors:
             raise RuntimeError(f"{self.name}: injected fault at step {self.t + 1}")
         if action not in (0, 1):
             raise ValueError(f"{self.name}: action must be 0 or 1, got {action}")
-        self.main.step(action)
-        self.other.step(int(self.rng.integers(2)))
-        if self.other.fallen():
-            self.other.reset(self.rng)
-        self.gauge = float(np.clip(self.gauge + self.opts["gauge_step"] * self.rng.standard_normal(), 0.0, 1.0))
-        self.light, self.t = action, self.t + 1
-        if self.player is not None:
-            self.player.advance()
-        terminated = self.main.fallen()
-        truncated = not terminated and self.t >= self.opts["max_steps"]
-        reward = 0.0 if terminated else 1.0 + 0.5 * self.gauge
+        reward, terminated, truncated = 0.0, False, False
+        for _ in range(self.action_repeat):
+            self.main.step(action)
+            self.other.step(int(self.rng.integers(2)))
+            if self.other.fallen():
+                self.other.reset(self.rng)
+            self.gauge = float(np.clip(self.gauge + self.opts["gauge_step"] * self.rng.standard_normal(), 0.0, 1.0))
+            self.t += 1
+            if self.player is not None:
+                self.player.advance()
+            terminated = self.main.fallen()
+            truncated = not terminated and self.t >= self.opts["max_steps"]
+            reward += 0.0 if terminated else 1.0 + 0.5 * self.gauge
+            if terminated or truncated:
+                break
+        self.light = action
         self.last_obs = self._draw()
         return self.last_obs, reward, terminated, truncated, self._info()
 

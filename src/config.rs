@@ -44,6 +44,9 @@ pub struct TrainConfig {
     pub env_steps: usize,
     /// Env steps of random actions before the first update.
     pub prefill: usize,
+    /// World-model updates alone, before the first burst (DreamerV1's `pretrain`): the
+    /// actor learns nothing from a model that does not yet know the dynamics.
+    pub pretrain: usize,
     /// Env steps between two bursts of updates, and updates per burst.
     pub update_every: usize,
     pub updates: usize,
@@ -64,6 +67,7 @@ impl Default for TrainConfig {
         TrainConfig {
             env_steps: 1_000_000,
             prefill: 5000,
+            pretrain: 0,
             update_every: 1000,
             updates: 100,
             batch: 50,

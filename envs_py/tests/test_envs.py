@@ -127,6 +127,19 @@ def test_cartpole_reward_and_termination():
     assert t < 100
 
 
+def test_cartpole_action_repeat_is_k_physics_steps_with_their_rewards_summed():
+    single, repeated = envs_py.make("cartpole_factors", seed=3), envs_py.make("cartpole_factors", seed=3, action_repeat=2)
+    single.reset(seed=3)
+    repeated.reset(seed=3)
+    assert repeated.action_repeat == 2 and repeated.steps_per_episode == 250
+    for a in [1, 1, 0, 1, 0, 0]:
+        r1 = single.step(a)[1] + single.step(a)[1]
+        obs, r2, term, _, info = repeated.step(a)
+        assert not term and r2 == pytest.approx(r1)
+        assert np.array_equal(obs, single.render())
+        assert np.array_equal(info["factors"]["cartpole"], single.main.state.astype(np.float32))
+
+
 def test_vector_env_equals_single_envs():
     n, steps = 2, 30
     acts = np.random.default_rng(0).integers(0, 2, (steps, n))

@@ -270,6 +270,17 @@ impl<'a> PixelRun<'a> {
         Ok(a)
     }
 
+    /// `train.pretrain` updates of the world model alone, before the first burst.
+    fn pretrain(&mut self) -> Result<String> {
+        let (t, started) = (&self.cfg.train, Instant::now());
+        for _ in 0..t.pretrain {
+            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
+            self.learner.wm.step(&batch, &mut self.noise)?;
+            self.counters.updates += 1;
+        }
+        Ok(format!("pretrained the world model: {} updates in {:.0} s", t.pretrain, started.elapsed().as_secs_f64()))
+    }
+
     /// One burst of updates, with the evaluation when it is due: the metrics row.
     fn burst(&mut self, mut row: Row) -> Result<Row> {
         let t = &self.cfg.train;
@@ -329,6 +340,9 @@ impl<'a> PixelRun<'a> {
             bar.set_position(self.collector.env_steps);
             if self.collector.env_steps >= self.counters.next_update && self.replay.windows(t.length) > 0 {
                 self.counters.next_update = self.collector.env_steps + t.update_every as u64;
+                if self.counters.updates == 0 && t.pretrain > 0 {
+                    say(&bar, self.pretrain()?);
+                }
                 let done = self.burst(std::mem::take(&mut row))?;
                 say(&bar, row_line(&done, t.env_steps));
                 bar.set_message(bar_message(&done));
