@@ -54,6 +54,13 @@ impl Mlp {
         let layers = sizes.windows(2).enumerate().map(|(i, w)| candle_nn::linear(w[0], w[1], vb.pp(format!("l{i}")))).collect::<Result<_>>()?;
         Ok(Mlp { layers, act })
     }
+
+    /// The same network with detached weights: gradients reach its input, not its
+    /// parameters (an actor's step through a critic need not compute the critic's).
+    pub fn frozen(&self) -> Mlp {
+        let layers = self.layers.iter().map(|l| Linear::new(l.weight().detach(), l.bias().map(|b| b.detach()))).collect();
+        Mlp { layers, act: self.act }
+    }
 }
 
 impl Module for Mlp {

@@ -59,6 +59,11 @@ impl Critics {
         let [a1, a2] = self.both(s, a)?;
         Ok(a1.minimum(&a2)?)
     }
+
+    /// The critics with detached weights, for the actor's step.
+    fn frozen(&self) -> Critics {
+        Critics { q: [self.q[0].frozen(), self.q[1].frozen()] }
+    }
 }
 
 pub struct Sac {
@@ -153,7 +158,7 @@ impl Sac {
             }
             None => weighted_entropy(log_pi, &w)?,
         };
-        let actor_loss = (self.critics.min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
+        let actor_loss = (self.critics.frozen().min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
         self.actor_opt.step(&actor_loss.backward()?)?;
         let entropy = weighted_entropy(log_pi, &w.ones_like()?)?.mean_all()?;
 

@@ -49,30 +49,35 @@ impl SacBench {
     }
 
     pub fn run(&self) -> Result<Value> {
-        // Ours runs on one thread by choice (crate::threads); PyTorch gets every core.
-        let threads = crate::threads::cores();
+        // Ours runs on one thread (state mode, crate::threads), and so does PyTorch for the
+        // ratio; PyTorch on every core is timed too, for reference.
+        let cores = crate::threads::cores();
         let mut rows = Vec::new();
-        println!("{:<8} {:>10} {:>10} {:>8}   (ms per update, S={} A={} hidden {} batch {}, {threads} threads for PyTorch, 1 for ours)", "agent", "ours", "torch", "ratio", self.state, self.action, self.hidden, self.batch);
+        println!("{:<8} {:>10} {:>10} {:>8} {:>16}   (ms per update, S={} A={} hidden {} batch {}, 1 thread each; last column PyTorch on {cores})", "agent", "ours", "torch", "ratio", "torch all cores", self.state, self.action, self.hidden, self.batch);
         for cip in [false, true] {
-            let mut args = ["--state", &self.state.to_string(), "--action", &self.action.to_string(), "--hidden", &self.hidden.to_string(), "--batch", &self.batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from).to_vec();
-            if cip {
-                args.push("--cip".into());
-            }
-            let (mut ours, mut torch) = (f64::MAX, None::<f64>);
+            let args = |threads: usize| {
+                let mut args = ["--state", &self.state.to_string(), "--action", &self.action.to_string(), "--hidden", &self.hidden.to_string(), "--batch", &self.batch.to_string(), "--steps", &self.steps.to_string(), "--threads", &threads.to_string()].map(String::from).to_vec();
+                if cip {
+                    args.push("--cip".into());
+                }
+                args
+            };
+            let (mut ours, mut torch, mut torch_all) = (f64::MAX, None::<f64>, None::<f64>);
+            let best = |slot: &mut Option<f64>, ms: f64| *slot = Some(slot.map_or(ms, |t| t.min(ms)));
             for _ in 0..self.rounds.max(1) {
                 ours = ours.min(self.ours_ms(cip)?);
                 if self.peer {
-                    let ms = peer_ms("bench/sac.py", &args)?;
-                    torch = Some(torch.map_or(ms, |t| t.min(ms)));
+                    best(&mut torch, peer_ms("bench/sac.py", &args(1))?);
+                    best(&mut torch_all, peer_ms("bench/sac.py", &args(cores))?);
                 }
             }
             let ratio = torch.map(|t| ours / t);
             let name = if cip { "cip_sac" } else { "sac" };
             let fmt = |v: Option<f64>, p: usize| v.map(|v| format!("{v:.p$}")).unwrap_or_else(|| "-".into());
-            println!("{name:<8} {ours:>10.2} {:>10} {:>8}", fmt(torch, 2), fmt(ratio, 3));
-            rows.push(json!({"agent": name, "ours_ms": ours, "torch_ms": torch, "ratio": ratio, "ours_updates_per_s": 1e3 / ours}));
+            println!("{name:<8} {ours:>10.2} {:>10} {:>8} {:>16}", fmt(torch, 2), fmt(ratio, 3), fmt(torch_all, 2));
+            rows.push(json!({"agent": name, "ours_ms": ours, "torch_ms": torch, "ratio": ratio, "torch_all_cores_ms": torch_all, "ours_updates_per_s": 1e3 / ours}));
         }
         let ratio = rows[0]["ratio"].clone();
-        Ok(json!({"bench": "sac", "threads": threads, "batch": self.batch, "hidden": self.hidden, "rows": rows, "ratio": ratio}))
+        Ok(json!({"bench": "sac", "threads": 1, "cores": cores, "batch": self.batch, "hidden": self.hidden, "rows": rows, "ratio": ratio}))
     }
 }
