@@ -107,7 +107,8 @@ pub fn curves(path: &Path, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) 
         }
         let (x0, x1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
         let (y0, y1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-        let pad = ((y1 - y0) * 0.05).max(1e-6);
+        // A flat series (a baseline logged once, a count that stays 0) gets a visible range.
+        let pad = if y1 > y0 { (y1 - y0) * 0.05 } else { (y0.abs() * 0.1).max(1.0) };
         let mut chart = ChartBuilder::on(area)
             .caption(name.as_str(), ("sans-serif", 16))
             .margin(8)
@@ -116,6 +117,9 @@ pub fn curves(path: &Path, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) 
             .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
             .map_err(|e| plot_error(path, e))?;
         chart.configure_mesh().x_desc(x_label).x_labels(4).y_labels(5).label_style(("sans-serif", 11)).draw().map_err(|e| plot_error(path, e))?;
+        if finite.len() == 1 {
+            chart.draw_series(finite.iter().map(|&p| Circle::new(p, 3, BLUE.filled()))).map_err(|e| plot_error(path, e))?;
+        }
         chart.draw_series(LineSeries::new(finite, &BLUE)).map_err(|e| plot_error(path, e))?;
     }
     root.present().map_err(|e| plot_error(path, e))
@@ -126,4 +130,21 @@ pub fn to_images(x: &Tensor) -> Result<Vec<RgbImage>> {
     let u8s = ((x.clamp(-0.5, 0.5)? + 0.5)? * 255.0)?.round()?.to_dtype(DType::U8)?.permute((0, 2, 3, 1))?.contiguous()?;
     let (n, h, w, _) = u8s.dims4()?;
     (0..n).map(|i| RgbImage::from_raw(w as u32, h as u32, u8s.get(i)?.flatten_all()?.to_vec1::<u8>()?).ok_or_else(|| Error::Msg("bad frame".into()))).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn curves_draw_a_single_point_and_a_flat_series() {
+        let path = std::env::temp_dir().join(format!("cip-curves-{}.png", std::process::id()));
+        let series = vec![("random_return".to_string(), vec![(2000.0, 21.9)]), ("env_faults".to_string(), vec![(0.0, 0.0), (10.0, 0.0)]), ("loss".to_string(), vec![(0.0, 3.0), (10.0, 1.0)])];
+        curves(&path, "env steps", &series).unwrap();
+        let img = image::open(&path).unwrap().to_rgb8();
+        std::fs::remove_file(&path).ok();
+        // The single point is drawn: its panel (the first of four) holds blue pixels.
+        let blue = (0..320).flat_map(|x| (0..220).map(move |y| (x, y))).filter(|&(x, y)| img.get_pixel(x, y).0 == [0, 0, 255]).count();
+        assert!(blue > 0, "the single-point series left its panel empty");
+    }
 }
