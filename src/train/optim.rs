@@ -57,13 +57,27 @@ impl Adam {
     }
 
     /// One update from the gradients; variables without a gradient are left as they are.
+    /// On the CPU each f32 variable is updated in place in three passes ([`fused`]);
+    /// elsewhere with tensor ops (a dozen element-wise passes and allocations).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_with(grads, true)
+    }
+
+    fn step_with(&mut self, grads: &GradStore, allow_fused: bool) -> Result<()> {
         self.step += 1;
         let c = self.config;
         let t = self.step as i32;
         let (bias1, bias2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var) else { continue };
+            if allow_fused && var.device().is_cpu() && var.dtype() == DType::F32 && var.is_contiguous() && self.m[i].is_contiguous() && self.v[i].is_contiguous() {
+                let g = g.contiguous()?;
+                self.m[i].inplace_op2(&g, &fused::Moment { decay: c.beta1 as f32, square: false })?;
+                self.v[i].inplace_op2(&g, &fused::Moment { decay: c.beta2 as f32, square: true })?;
+                let update = fused::Update { lr: (c.lr / bias1) as f32, inv_bias2: (1.0 / bias2) as f32, eps: c.eps as f32, keep: (1.0 - c.lr * c.weight_decay) as f32 };
+                var.as_tensor().inplace_op3(&self.m[i], &self.v[i], &update)?;
+                continue;
+            }
             let m = ((&self.m[i] * c.beta1)? + (g * (1.0 - c.beta1))?)?;
             let v = ((&self.v[i] * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             let update = ((&m * (c.lr / bias1))? / ((&v * (1.0 / bias2))?.sqrt()? + c.eps)?)?;
@@ -119,6 +133,70 @@ impl Adam {
     }
 }
 
+/// Adam's passes as in-place candle ops on contiguous f32 CPU storage.
+mod fused {
+    use candle_core::{bail, CpuStorage, InplaceOp2, InplaceOp3, Layout, Result};
+
+    fn slice<'a>(s: &'a CpuStorage, l: &Layout, name: &str) -> Result<&'a [f32]> {
+        match (s, l.contiguous_offsets()) {
+            (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
+            _ => bail!("{name}: needs contiguous f32"),
+        }
+    }
+
+    fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, name: &str) -> Result<&'a mut [f32]> {
+        match (s, l.contiguous_offsets()) {
+            (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
+            _ => bail!("{name}: needs contiguous f32"),
+        }
+    }
+
+    /// m <- decay m + (1 - decay) g (or g^2 with `square`).
+    pub struct Moment {
+        pub decay: f32,
+        pub square: bool,
+    }
+
+    impl InplaceOp2 for Moment {
+        fn name(&self) -> &'static str {
+            "adam-moment"
+        }
+
+        fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+            let (m, g) = (slice_mut(s1, l1, self.name())?, slice(s2, l2, self.name())?);
+            let (d, e) = (self.decay, 1.0 - self.decay);
+            if self.square {
+                m.iter_mut().zip(g).for_each(|(m, &g)| *m = d * *m + e * (g * g));
+            } else {
+                m.iter_mut().zip(g).for_each(|(m, &g)| *m = d * *m + e * g);
+            }
+            Ok(())
+        }
+    }
+
+    /// theta <- keep theta - lr m / (sqrt(v inv_bias2) + eps), with lr holding 1 / bias1.
+    pub struct Update {
+        pub lr: f32,
+        pub inv_bias2: f32,
+        pub eps: f32,
+        pub keep: f32,
+    }
+
+    impl InplaceOp3 for Update {
+        fn name(&self) -> &'static str {
+            "adam-update"
+        }
+
+        fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<()> {
+            let (theta, m, v) = (slice_mut(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+            for ((t, &m), &v) in theta.iter_mut().zip(m).zip(v) {
+                *t = self.keep * *t - self.lr * m / ((v * self.inv_bias2).sqrt() + self.eps);
+            }
+            Ok(())
+        }
+    }
+}
+
 /// Scale the gradients of `vars` so that their global L2 norm is at most `max_norm`.
 /// Returns the norm before clipping.
 pub fn clip_grad_norm<'a>(grads: &mut GradStore, vars: impl IntoIterator<Item = &'a Var>, max_norm: f64) -> Result<f64> {
@@ -157,6 +235,21 @@ mod tests {
         let vars = p.vars();
         let w = vars[0].1.clone();
         (w, Adam::new(vars, AdamConfig { lr: 0.1, weight_decay: 0.01, ..Default::default() }).unwrap())
+    }
+
+    #[test]
+    fn the_fused_step_matches_the_tensor_op_step() {
+        let ((w1, mut fused), (w2, mut plain)) = (setup(), setup());
+        for _ in 0..10 {
+            fused.step(&quadratic_grads(&w1)).unwrap();
+            plain.step_with(&quadratic_grads(&w2), false).unwrap();
+        }
+        let (a, b) = (w1.as_tensor().to_vec1::<f32>().unwrap(), w2.as_tensor().to_vec1::<f32>().unwrap());
+        // The tensor ops scale in f64 and round once per op; the fused passes stay in f32.
+        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-4), "{a:?} {b:?}");
+        let (sa, sb) = (fused.state().unwrap(), plain.state().unwrap());
+        let v = |s: &HashMap<String, Tensor>, k: &str| s[k].to_vec1::<f32>().unwrap();
+        assert!(v(&sa, "v.w").iter().zip(v(&sb, "v.w")).all(|(x, y)| (x - y).abs() < 1e-4 * y.abs().max(1.0)));
     }
 
     #[test]
