@@ -72,8 +72,8 @@ impl Adam {
             let Some(g) = grads.get(var) else { continue };
             if allow_fused && var.device().is_cpu() && var.dtype() == DType::F32 && var.is_contiguous() && self.m[i].is_contiguous() && self.v[i].is_contiguous() {
                 let g = g.contiguous()?;
-                self.m[i].inplace_op2(&g, &fused::Moment { decay: c.beta1 as f32, square: false })?;
-                self.v[i].inplace_op2(&g, &fused::Moment { decay: c.beta2 as f32, square: true })?;
+                self.m[i].inplace_op2(&g, &fused::Moment { decay: c.beta1 as f32, rest: (1.0 - c.beta1) as f32, square: false })?;
+                self.v[i].inplace_op2(&g, &fused::Moment { decay: c.beta2 as f32, rest: (1.0 - c.beta2) as f32, square: true })?;
                 let update = fused::Update { lr: (c.lr / bias1) as f32, inv_bias2: (1.0 / bias2) as f32, eps: c.eps as f32, keep: (1.0 - c.lr * c.weight_decay) as f32 };
                 var.as_tensor().inplace_op3(&self.m[i], &self.v[i], &update)?;
                 continue;
@@ -151,9 +151,11 @@ mod fused {
         }
     }
 
-    /// m <- decay m + (1 - decay) g (or g^2 with `square`).
+    /// m <- decay m + rest g (or g^2 with `square`), with rest = 1 - decay rounded from f64
+    /// as the tensor ops round it, so that both paths give the same bits.
     pub struct Moment {
         pub decay: f32,
+        pub rest: f32,
         pub square: bool,
     }
 
@@ -164,7 +166,7 @@ mod fused {
 
         fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
             let (m, g) = (slice_mut(s1, l1, self.name())?, slice(s2, l2, self.name())?);
-            let (d, e) = (self.decay, 1.0 - self.decay);
+            let (d, e) = (self.decay, self.rest);
             if self.square {
                 m.iter_mut().zip(g).for_each(|(m, &g)| *m = d * *m + e * (g * g));
             } else {
@@ -245,11 +247,13 @@ mod tests {
             plain.step_with(&quadratic_grads(&w2), false).unwrap();
         }
         let (a, b) = (w1.as_tensor().to_vec1::<f32>().unwrap(), w2.as_tensor().to_vec1::<f32>().unwrap());
-        // The tensor ops scale in f64 and round once per op; the fused passes stay in f32.
-        assert!(a.iter().zip(&b).all(|(x, y)| (x - y).abs() < 1e-4), "{a:?} {b:?}");
+        // Bit for bit: runs keep their results whichever path their device takes.
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&a), bits(&b), "{a:?} {b:?}");
         let (sa, sb) = (fused.state().unwrap(), plain.state().unwrap());
         let v = |s: &HashMap<String, Tensor>, k: &str| s[k].to_vec1::<f32>().unwrap();
-        assert!(v(&sa, "v.w").iter().zip(v(&sb, "v.w")).all(|(x, y)| (x - y).abs() < 1e-4 * y.abs().max(1.0)));
+        assert_eq!(bits(&v(&sa, "v.w")), bits(&v(&sb, "v.w")));
+        assert_eq!(bits(&v(&sa, "m.w")), bits(&v(&sb, "m.w")));
     }
 
     #[test]
