@@ -24,12 +24,27 @@ pub fn cholesky_solve(a: &[f64], n: usize, b: &[f64], m: usize) -> Vec<f64> {
     x
 }
 
+/// sum_i f(a_i, b_i), over 8 independent partial sums so that the loop vectorises.
+#[inline(always)]
+pub fn lane_sum(a: &[f64], b: &[f64], f: impl Fn(f64, f64) -> f64) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0f64; LANES];
+    let (ac, bc) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 = ac.remainder().iter().zip(bc.remainder()).map(|(&x, &y)| f(x, y)).sum();
+    for (x, y) in ac.zip(bc) {
+        for l in 0..LANES {
+            acc[l] += f(x[l], y[l]);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 pub fn dot(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    lane_sum(a, b, |x, y| x * y)
 }
 
 pub fn mean(a: &[f64]) -> f64 {
-    a.iter().sum::<f64>() / a.len() as f64
+    lane_sum(a, a, |x, _| x) / a.len() as f64
 }
 
 /// Population standard deviation (ddof = 0, as numpy's default).

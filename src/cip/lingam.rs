@@ -11,8 +11,9 @@
 
 use rayon::prelude::*;
 
+use super::entropy_sums::residual_sums;
 use crate::error::{Error, Result};
-use crate::linalg::{centred, dot, gram, mean, ols, std};
+use crate::linalg::{centred, dot, gram, lane_sum, mean, ols, std};
 
 #[derive(Debug, Clone, PartialEq)]
 pub struct Lingam {
@@ -36,14 +37,6 @@ const K1: f64 = 79.047;
 const K2: f64 = 7.4129;
 const GAMMA: f64 = 0.37457;
 
-/// log cosh(v) = |v| + log(1 + exp(-2|v|)) - log 2: one exponential and one logarithm of a
-/// number in (1, 2], whose absolute error (what a mean over samples needs) is that of
-/// log1p at a fraction of glibc's log1p cost.
-fn log_cosh(v: f64) -> f64 {
-    let a = v.abs();
-    a + (1.0 + (-2.0 * a).exp()).ln() - std::f64::consts::LN_2
-}
-
 /// Maximum-entropy approximation of the differential entropy of a standardised variable,
 /// from the means of log cosh(u) and u exp(-u^2 / 2).
 fn entropy_from(mean_log_cosh: f64, mean_u_gauss: f64) -> f64 {
@@ -52,7 +45,7 @@ fn entropy_from(mean_log_cosh: f64, mean_u_gauss: f64) -> f64 {
 
 fn entropy(u: &[f64]) -> f64 {
     let n = u.len() as f64;
-    let (lc, ug) = u.iter().fold((0f64, 0f64), |(lc, ug), &v| (lc + log_cosh(v), ug + v * (-(v * v) / 2.0).exp()));
+    let [lc, ug, _, _] = residual_sums(u, u, 0.0, 1.0, 0.0, 1.0);
     entropy_from(lc / n, ug / n)
 }
 
@@ -67,27 +60,15 @@ fn standardise(x: &[f64]) -> Vec<f64> {
 fn pair_diff(a: &[f64], b: &[f64], h_a: f64, h_b: f64) -> f64 {
     let n = a.len() as f64;
     let (ma, mb) = (mean(a), mean(b));
-    let (mut sab, mut saa, mut sbb) = (0f64, 0f64, 0f64);
-    for (&x, &y) in a.iter().zip(b) {
-        let (dx, dy) = (x - ma, y - mb);
-        sab += dx * dy;
-        saa += dx * dx;
-        sbb += dy * dy;
-    }
+    let sab = lane_sum(a, b, |x, y| (x - ma) * (y - mb));
+    let saa = lane_sum(a, a, |x, _| (x - ma) * (x - ma));
+    let sbb = lane_sum(b, b, |y, _| (y - mb) * (y - mb));
     // lingam's residual coefficient: cov with ddof 1 over var with ddof 0.
     let (k_ab, k_ba) = (sab / (n - 1.0) / (sbb / n), sab / (n - 1.0) / (saa / n));
     // Population variance of r = x - k y: (Sxx - 2k Sxy + k^2 Syy) / n.
     let s_ab = ((saa - 2.0 * k_ab * sab + k_ab * k_ab * sbb) / n).sqrt();
     let s_ba = ((sbb - 2.0 * k_ba * sab + k_ba * k_ba * saa) / n).sqrt();
-    let (mut lc1, mut ug1, mut lc2, mut ug2) = (0f64, 0f64, 0f64, 0f64);
-    for (&x, &y) in a.iter().zip(b) {
-        let u1 = (x - k_ab * y) / s_ab;
-        let u2 = (y - k_ba * x) / s_ba;
-        lc1 += log_cosh(u1);
-        ug1 += u1 * (-(u1 * u1) / 2.0).exp();
-        lc2 += log_cosh(u2);
-        ug2 += u2 * (-(u2 * u2) / 2.0).exp();
-    }
+    let [lc1, ug1, lc2, ug2] = residual_sums(a, b, k_ab, s_ab, k_ba, s_ba);
     (h_b + entropy_from(lc1 / n, ug1 / n)) - (h_a + entropy_from(lc2 / n, ug2 / n))
 }
 
@@ -211,8 +192,11 @@ fn lasso_bic(x: &[Vec<f64>], y: &[f64]) -> Vec<f64> {
     let yc = centred(y);
     let g = gram(&xc);
     let xy: Vec<f64> = xc.iter().map(|c| dot(c, &yc)).collect();
+    // |y - X c|^2 = y'y - 2 c'X'y + c'G c: O(k^2) per point of the path instead of O(n k).
+    let yy = dot(&yc, &yc);
     let rss = |coef: &[f64]| -> f64 {
-        (0..n).map(|s| (yc[s] - (0..k).map(|j| xc[j][s] * coef[j]).sum::<f64>()).powi(2)).sum()
+        let gc = (0..k).map(|i| coef[i] * (0..k).map(|j| g[i * k + j] * coef[j]).sum::<f64>()).sum::<f64>();
+        (yy - 2.0 * dot(coef, &xy) + gc).max(0.0)
     };
     let ols_coef = ols(&xc.iter().map(Vec::as_slice).collect::<Vec<_>>(), &yc, false);
     let noise = rss(&ols_coef) / (n as f64 - k as f64 - 1.0);

@@ -5,4 +5,5 @@ pub mod augment;
 pub mod causal;
 pub mod config;
 pub mod empowerment;
+mod entropy_sums;
 pub mod lingam;
