@@ -1,5 +1,5 @@
 """PyTorch mirror of `cip bench world-model`: one full update of the four-block world model
-(encoder, RSSM over T steps, decoder, reward head, per-block KL with free nats, the four
+(encoder, RSSM over T steps, decoder, reward head, per-block balanced KL with free nats, the four
 mutual-information estimators, per-block visualisation decoders; backward, clipping at 100,
 Adam for the model and for the estimators), at the same shapes and thread count as ours.
 Prints one JSON line: ms per update.
@@ -109,7 +109,10 @@ def update(wm, est, opt, est_opt, obs, actions, rewards, vis_frames):
         for k, m, s in zip(BLOCKS, means.split(sizes, -1), stds.split(sizes, -1)):
             s = F.softplus(s) + MIN_STD
             z[k] = m + s * torch.randn_like(s)
-            kl_t[k] = kl((m, s), priors[k])
+            # Balanced as ours (world_model.kl_balance = 0.8): the prior's and the
+            # posterior's sides each against the other detached.
+            pm, ps = priors[k]
+            kl_t[k] = (kl((m.detach(), s.detach()), (pm, ps)), kl((m, s), (pm.detach(), ps.detach())))
         hs.append(dict(h))
         zs.append(dict(z))
         kls.append(kl_t)
@@ -121,7 +124,8 @@ def update(wm, est, opt, est_opt, obs, actions, rewards, vis_frames):
     r = rewards.transpose(0, 1).reshape(-1)
     loss = loss + (0.5 * (wm.reward(sr).squeeze(1) - r) ** 2).mean()
     for k, (beta, free) in KL.items():
-        loss = loss + beta * torch.stack([kl_t[k] for kl_t in kls]).clamp(min=free).mean()
+        dyn, rep = (torch.stack([kl_t[k][i] for kl_t in kls]).clamp(min=free).mean() for i in (0, 1))
+        loss = loss + beta * (0.8 * dyn + 0.2 * rep)
     prev_full = torch.cat([feat(list(BLOCKS), i) for i in range(t - 1)]).detach()
     a_prev = acts[1:].reshape((t - 1) * b, -1)
     r_t = r[b:].unsqueeze(1)
