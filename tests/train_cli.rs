@@ -95,9 +95,10 @@ fn sigterm_writes_a_checkpoint_before_exit() {
     std::fs::remove_dir_all(dir).ok();
 }
 
-/// A tiny CIP agent run on cartpole_factors (the quickstart preset, shrunk).
+/// A tiny CIP agent run on cartpole_factors (the quickstart preset, shrunk). Action repeat
+/// 1: its untrained policy's episodes last long enough for the 8-step still.
 const TINY_AGENT: &[&str] = &[
-    "--set", "train.env_steps=400", "--set", "train.prefill=100", "--set", "train.update_every=50", "--set", "train.updates=1",
+    "--set", "env.options.action_repeat=1", "--set", "train.pretrain=5", "--set", "train.env_steps=400", "--set", "train.prefill=100", "--set", "train.update_every=50", "--set", "train.updates=1",
     "--set", "train.batch=2", "--set", "train.length=6", "--set", "train.checkpoint_every=100",
     "--set", "eval.every=200", "--set", "eval.episodes=2",
     "--set", "world_model.pixels.depth=4", "--set", "world_model.hidden=32", "--set", "world_model.vis_frames=4",
