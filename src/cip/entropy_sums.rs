@@ -59,6 +59,8 @@ fn sums_generic(x: &[f64], y: &[f64], k1: f64, s1: f64, k2: f64, s2: f64) -> [f6
     let (xc, yc) = (x.chunks_exact(LANES), y.chunks_exact(LANES));
     let (xr, yr) = (xc.remainder(), yc.remainder());
     let term = |u: f64| (log_cosh(u), u * exp_nonpositive(-(u * u) / 2.0));
+    // The lane body is written out here and in the tail loop: folding it into a closure
+    // that captures `acc` stops the vectorisation (cip bench lingam went 4x slower).
     for (xs, ys) in xc.zip(yc) {
         for l in 0..LANES {
             let (u1, u2) = ((xs[l] - k1 * ys[l]) / s1, (ys[l] - k2 * xs[l]) / s2);

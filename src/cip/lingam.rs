@@ -45,6 +45,8 @@ fn entropy_from(mean_log_cosh: f64, mean_u_gauss: f64) -> f64 {
 
 fn entropy(u: &[f64]) -> f64 {
     let n = u.len() as f64;
+    // The pair kernel with both residuals equal to u: its second half repeats the first,
+    // which costs one pass per variable and round against the pairs' p^2 / 2.
     let [lc, ug, _, _] = residual_sums(u, u, 0.0, 1.0, 0.0, 1.0);
     entropy_from(lc / n, ug / n)
 }
