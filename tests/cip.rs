@@ -94,7 +94,7 @@ fn the_inverse_model_learns_actions_from_transitions() {
         (s, a, s_next)
     };
     let params = Params::new(4);
-    let inv = InverseDynamics::new(params.builder(&Device::Cpu), 4, Target::Gaussian(2), &[64, 64]).unwrap();
+    let inv = InverseDynamics::new(params.builder(&Device::Cpu), 4, Target::Gaussian(2), &[64, 64], 1e-3).unwrap();
     let mut opt = Adam::new(params.vars(), AdamConfig { lr: 3e-3, ..Default::default() }).unwrap();
     let (s, a, s1) = batch(&mut noise);
     let first = inv.loss(&s, &s1, &a).unwrap().to_scalar::<f32>().unwrap();

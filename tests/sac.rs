@@ -7,33 +7,40 @@ use candle_core::{DType, Device, Tensor};
 use ifactor_cip::agent::config::SacConfig;
 use ifactor_cip::agent::sac::Sac;
 use ifactor_cip::cip::causal::CausalStructure;
-use ifactor_cip::cip::config::CipConfig;
+use ifactor_cip::cip::config::{CipConfig, EmpowermentEstimate};
 use ifactor_cip::train::noise::Noise;
 use ifactor_cip::train::transitions::Transitions;
 
 #[test]
 fn cip_sac_trains_its_inverse_model_and_its_losses_stay_finite() {
-    // s' = s + 0.5 [a, a]: the action is recoverable from (s, s').
-    let cfg = SacConfig { hidden: vec![64, 64], ..Default::default() };
-    let mut sac = Sac::new(&cfg, Some(&CipConfig::default()), 4, 2, 0, &Device::Cpu).unwrap();
-    let mut noise = Noise::new(1);
-    let mut causal = CausalStructure::neutral(4, 2);
-    causal.uncontrollable = vec![3];
-    causal.weights = vec![1.5, 0.5];
-    let batch = |noise: &mut Noise| {
-        let s = noise.normal(&(128, 4).into(), &Device::Cpu).unwrap();
-        let a = noise.normal(&(128, 2).into(), &Device::Cpu).unwrap().tanh().unwrap();
-        let s_next = (&s + (Tensor::cat(&[&a, &a], 1).unwrap() * 0.5).unwrap()).unwrap();
-        Transitions { r: s.narrow(1, 0, 1).unwrap().squeeze(1).unwrap(), s, a, s_next, cont: Tensor::ones(128, DType::F32, &Device::Cpu).unwrap() }
-    };
-    let first = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
-    let mut last = first.clone();
-    for _ in 0..300 {
-        last = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
-        assert!(last.values().all(|v| v.is_finite()), "{last:?}");
+    for estimate in [EmpowermentEstimate::Sampled, EmpowermentEstimate::Entropies] {
+        // s' = s + 0.5 [a, a]: the action is recoverable from (s, s').
+        let cfg = SacConfig { hidden: vec![64, 64], ..Default::default() };
+        let cip = CipConfig { empowerment_estimate: estimate, ..Default::default() };
+        let mut sac = Sac::new(&cfg, Some(&cip), 4, 2, 0, &Device::Cpu).unwrap();
+        let mut noise = Noise::new(1);
+        let mut causal = CausalStructure::neutral(4, 2);
+        causal.uncontrollable = vec![3];
+        causal.weights = vec![1.5, 0.5];
+        let batch = |noise: &mut Noise| {
+            let s = noise.normal(&(128, 4).into(), &Device::Cpu).unwrap();
+            let a = noise.normal(&(128, 2).into(), &Device::Cpu).unwrap().tanh().unwrap();
+            let s_next = (&s + (Tensor::cat(&[&a, &a], 1).unwrap() * 0.5).unwrap()).unwrap();
+            Transitions { r: s.narrow(1, 0, 1).unwrap().squeeze(1).unwrap(), s, a, s_next, cont: Tensor::ones(128, DType::F32, &Device::Cpu).unwrap() }
+        };
+        let first = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+        let mut last = first.clone();
+        for _ in 0..300 {
+            last = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+            assert!(last.values().all(|v| v.is_finite()), "{estimate:?}: {last:?}");
+        }
+        assert!(last["inverse_loss"] < first["inverse_loss"] - 1.0, "{estimate:?}: inverse loss {} -> {}", first["inverse_loss"], last["inverse_loss"]);
+        if estimate == EmpowermentEstimate::Entropies {
+            // q sharpens on the transitions, so H(q) falls and E = H(pi) - H(q) rises.
+            assert!(last["empowerment"] > first["empowerment"] + 1.0, "empowerment {} -> {}", first["empowerment"], last["empowerment"]);
+        }
+        assert!(last.contains_key("empowerment"));
     }
-    assert!(last["inverse_loss"] < first["inverse_loss"] - 1.0, "inverse loss {} -> {}", first["inverse_loss"], last["inverse_loss"]);
-    assert!(last.contains_key("empowerment"));
 }
 
 #[test]

@@ -129,7 +129,7 @@ impl ActorCritic {
                     InverseInput::All => ALL.to_vec(),
                 };
                 let target = if action.is_discrete() { Target::Categorical(action.dim()) } else { Target::Gaussian(action.dim()) };
-                let q = InverseDynamics::new(inverse_params.builder(device).pp("inverse"), rssm.feature_dim(&blocks), target, &cip.inverse_hidden)?;
+                let q = InverseDynamics::new(inverse_params.builder(device).pp("inverse"), rssm.feature_dim(&blocks), target, &cip.inverse_hidden, cip.inverse_min_std)?;
                 Some((q, blocks))
             } else {
                 None

@@ -6,7 +6,9 @@
 //!   (s_i, s'_i) for i in U (Eq. 5);
 //! - critic target: r + gamma c (min Q'(s', a') - alpha sum_i w_i log pi(a'_i | s')), a' ~ pi(s');
 //! - actor: maximise min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)),
-//!   a ~ pi(s), (s, s') the replayed transition (Eq. 7-9);
+//!   a ~ pi(s), (s, s') the replayed transition (Eq. 7-9); or, with
+//!   `cip.empowerment_estimate = "entropies"`, Eq. 8's entropies apart: the actor maximises
+//!   min Q + alpha H_w(pi), and the critic's reward is r - alpha H_w(q(.|s, s'));
 //! - q(a | s, s'), a Gaussian MLP, is fitted by maximum likelihood on the replayed
 //!   transitions.
 //!
@@ -22,7 +24,7 @@ use super::config::SacConfig;
 use super::policy::TanhNormal;
 use crate::cip::augment::partners;
 use crate::cip::causal::{swap_dims, CausalStructure};
-use crate::cip::config::CipConfig;
+use crate::cip::config::{CipConfig, EmpowermentEstimate};
 use crate::cip::empowerment::InverseDynamics;
 use crate::error::Result;
 use crate::nn::{Act, Mlp};
@@ -96,7 +98,7 @@ impl Sac {
         let targets = Critics::new(&target_params, device, state_dim + action_dim, &cfg.hidden)?;
         let inverse_params = Params::new(seed ^ 0x5ac2);
         let inverse = match cip {
-            Some(c) if c.empowerment => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden)?),
+            Some(c) if c.empowerment => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden, c.inverse_min_std)?),
             _ => None,
         };
         let adam = AdamConfig { lr: cfg.lr, ..Default::default() };
@@ -138,10 +140,20 @@ impl Sac {
         let alpha = self.alpha()?;
         let b = self.augment(batch, causal, noise)?;
 
+        // With Eq. 8's entropies apart, the reward gains -alpha sum_i w_i H(q(a_i | s, s')).
+        let entropies = self.cip.as_ref().is_some_and(|c| c.empowerment_estimate == EmpowermentEstimate::Entropies);
+        let q_entropy = match &self.inverse {
+            Some(q) if entropies => Some(q.entropy_dims(&b.s, &b.s_next)?.broadcast_mul(&w)?.sum(D::Minus1)?.detach()),
+            _ => None,
+        };
+        let r = match &q_entropy {
+            Some(h) => (&b.r - (h * alpha)?)?,
+            None => b.r.clone(),
+        };
         // Critic target: r + gamma c (min Q'(s', a') - alpha sum_i w_i log pi(a'_i | s')).
         let next = self.actor.sample(&b.s_next, noise)?;
         let soft = (self.targets.min(&b.s_next, &next.action)? + (weighted_entropy(next.log_prob_dims.as_ref().expect("tanh-Normal"), &w)? * alpha)?)?;
-        let target = (&b.r + ((&b.cont * self.cfg.gamma)? * soft)?)?.detach();
+        let target = (r + ((&b.cont * self.cfg.gamma)? * soft)?)?.detach();
         let [q1, q2] = self.critics.both(&b.s, &b.a)?;
         let critic_loss = (((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)? * 0.5)?;
         self.critic_opt.step(&critic_loss.backward()?)?;
@@ -150,6 +162,12 @@ impl Sac {
         let now = self.actor.sample(&b.s, noise)?;
         let log_pi = now.log_prob_dims.as_ref().expect("tanh-Normal");
         let bonus = match &self.inverse {
+            Some(_) if entropies => {
+                let h_pi = weighted_entropy(log_pi, &w)?;
+                let e = (&h_pi - q_entropy.as_ref().expect("computed above"))?;
+                m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
+                h_pi
+            }
             Some(q) => {
                 let log_q = q.log_prob_dims(&b.s, &b.s_next, &now.action)?;
                 let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;

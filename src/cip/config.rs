@@ -12,6 +12,21 @@ pub enum InverseInput {
     All,
 }
 
+/// How state mode estimates the empowerment H_w(pi(.|s)) - H_w(q(.|s, s')) of Eq. 8.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EmpowermentEstimate {
+    /// DESIGN 5.2: the actor maximises sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)),
+    /// a ~ pi(.|s), (s, s') replayed. The s' is the replayed action's outcome, so this is
+    /// -KL(pi || q): it pulls the policy toward the inverse model's guess of the replayed
+    /// action.
+    Sampled,
+    /// Eq. 8 as written: each entropy on its own. H_w(pi(.|s)) is SAC's weighted entropy in
+    /// the actor and the critic target; -H_w(q(.|s, s')), which the actor cannot change,
+    /// joins the transition's reward as in Eq. 9 (r + alpha E).
+    Entropies,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CipConfig {
@@ -23,6 +38,9 @@ pub struct CipConfig {
     pub empowerment: bool,
     /// alpha of the empowered reward r + alpha E (Eq. 9).
     pub alpha: f64,
+    /// State mode: how E is estimated (pixel mode imagines s' from the sampled action, and
+    /// uses log q - log pi).
+    pub empowerment_estimate: EmpowermentEstimate,
     /// The actor and value read s^r only ("w/i Cs" in the CIP appendix).
     pub mask_instead: bool,
     /// State mode: weigh entropy and empowerment by the causal action weights (Eq. 6-8);
@@ -32,6 +50,9 @@ pub struct CipConfig {
     pub inverse_input: InverseInput,
     pub inverse_hidden: Vec<usize>,
     pub inverse_lr: f64,
+    /// Smallest std of the inverse model's Gaussian over continuous actions. log q, and so
+    /// E_t, is at most -log(min_std) - 0.92 per action dimension.
+    pub inverse_min_std: f64,
 }
 
 impl Default for CipConfig {
@@ -41,11 +62,13 @@ impl Default for CipConfig {
             aug_ratio: 0.5,
             empowerment: true,
             alpha: 0.2,
+            empowerment_estimate: EmpowermentEstimate::Sampled,
             mask_instead: false,
             causal_weights: true,
             inverse_input: InverseInput::Ar,
             inverse_hidden: vec![256, 256],
             inverse_lr: 3e-4,
+            inverse_min_std: 1e-3,
         }
     }
 }
@@ -60,6 +83,9 @@ impl CipConfig {
         }
         if self.inverse_lr <= 0.0 {
             return Err(("cip.inverse_lr".into(), "must be positive".into()));
+        }
+        if self.inverse_min_std <= 0.0 {
+            return Err(("cip.inverse_min_std".into(), format!("must be positive, got {}", self.inverse_min_std)));
         }
         Ok(())
     }

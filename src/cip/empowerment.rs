@@ -33,8 +33,8 @@ pub struct InverseDynamics {
 }
 
 impl InverseDynamics {
-    pub fn new(vb: VarBuilder, state_dim: usize, action: Target, hidden: &[usize]) -> Result<Self> {
-        Ok(InverseDynamics { q: Conditional::new(vb, 2 * state_dim, action, hidden)? })
+    pub fn new(vb: VarBuilder, state_dim: usize, action: Target, hidden: &[usize], min_std: f64) -> Result<Self> {
+        Ok(InverseDynamics { q: Conditional::new(vb, 2 * state_dim, action, hidden, min_std)? })
     }
 
     /// log q(a | s, s') per row.
@@ -46,6 +46,11 @@ impl InverseDynamics {
     /// empowerment of state mode (Eq. 7).
     pub fn log_prob_dims(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
         self.q.log_prob_dims(&Tensor::cat(&[s, s_next], D::Minus1)?, a)
+    }
+
+    /// The entropy of q(. | s, s') per action dimension (N, A).
+    pub fn entropy_dims(&self, s: &Tensor, s_next: &Tensor) -> Result<Tensor> {
+        self.q.entropy_dims(&Tensor::cat(&[s, s_next], D::Minus1)?)
     }
 
     /// The maximum-likelihood loss on (detached) real transitions.

@@ -71,6 +71,8 @@ pub struct WorldModelConfig {
     pub head_hidden: Vec<usize>,
     /// Hidden layers of the mutual-information estimators.
     pub estimator_hidden: Vec<usize>,
+    /// Smallest std of the estimators' Gaussians (over rewards and continuous actions).
+    pub estimator_min_std: f64,
     /// Weight of the action mutual-information terms.
     pub lambda_a: f64,
     /// Weight of the reward mutual-information terms.
@@ -104,6 +106,7 @@ impl Default for WorldModelConfig {
             hidden: 200,
             head_hidden: vec![400, 400],
             estimator_hidden: vec![128, 128],
+            estimator_min_std: 0.1,
             lambda_a: 0.1,
             lambda_r: 0.1,
             min_std: 0.1,
@@ -145,6 +148,9 @@ impl WorldModelConfig {
         }
         if self.min_std <= 0.0 {
             return Err(("world_model.min_std".into(), "must be positive".into()));
+        }
+        if self.estimator_min_std <= 0.0 {
+            return Err(("world_model.estimator_min_std".into(), "must be positive".into()));
         }
         Ok(())
     }

@@ -34,15 +34,20 @@ pub enum Target {
 pub struct Conditional {
     net: Mlp,
     target: Target,
+    /// A Gaussian q's std is softplus(.) + min_std.
+    min_std: f64,
 }
 
 impl Conditional {
-    pub fn new(vb: VarBuilder, x_dim: usize, target: Target, hidden: &[usize]) -> Result<Self> {
+    /// `min_std` bounds a Gaussian q's density: where y is a deterministic function of x
+    /// (the reward given s^r), an unbounded q narrows without limit, and the gradient of
+    /// log q through x, which scales as 1 / std^2, with it.
+    pub fn new(vb: VarBuilder, x_dim: usize, target: Target, hidden: &[usize], min_std: f64) -> Result<Self> {
         let out = match target {
             Target::Gaussian(d) => 2 * d,
             Target::Categorical(n) => n,
         };
-        Ok(Conditional { net: Mlp::new(vb, x_dim, hidden, out, Act::Elu)?, target })
+        Ok(Conditional { net: Mlp::new(vb, x_dim, hidden, out, Act::Elu)?, target, min_std })
     }
 
     /// log q(y | x) for each row, shape (N,).
@@ -53,15 +58,32 @@ impl Conditional {
     /// The terms of log q(y | x) per dimension of y (N, D): a Gaussian's per-dimension
     /// densities, or a categorical's log-probability masked by the one-hot y.
     pub fn log_prob_dims(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        let out = self.net.forward(x)?;
         match self.target {
-            Target::Gaussian(d) => {
-                let mean = out.narrow(D::Minus1, 0, d)?;
-                let std = (softplus(&out.narrow(D::Minus1, d, d)?)? + 1e-3)?;
+            Target::Gaussian(_) => {
+                let (mean, std) = self.gaussian(x)?;
                 gaussian_log_prob_dims(y, &mean, &std)
             }
-            Target::Categorical(_) => log_softmax(&out)? * y,
+            Target::Categorical(_) => log_softmax(&self.net.forward(x)?)? * y,
         }
+    }
+
+    /// The entropy of q(. | x) per dimension of y (N, D): ln std + ln(2 pi e) / 2 for a
+    /// Gaussian; a categorical's whole entropy, (N, 1).
+    pub fn entropy_dims(&self, x: &Tensor) -> Result<Tensor> {
+        match self.target {
+            Target::Gaussian(_) => self.gaussian(x)?.1.log()? + 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln(),
+            Target::Categorical(_) => {
+                let log_p = log_softmax(&self.net.forward(x)?)?;
+                (log_p.exp()? * &log_p)?.sum_keepdim(D::Minus1)?.neg()
+            }
+        }
+    }
+
+    /// A Gaussian q's mean and std.
+    fn gaussian(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
+        let out = self.net.forward(x)?;
+        let d = out.dim(D::Minus1)? / 2;
+        Ok((out.narrow(D::Minus1, 0, d)?, (softplus(&out.narrow(D::Minus1, d, d)?)? + self.min_std)?))
     }
 }
 
@@ -91,6 +113,15 @@ pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, perm: &Tensor) -> Result<Te
     let joint = q.log_prob(x, y)?.mean(0)?;
     let shuffled = q.log_prob(x, &y.index_select(perm, 0)?)?.mean(0)?;
     joint - shuffled
+}
+
+/// What the model minimises for a CLUB term: the estimate clamped at zero. A mutual
+/// information is never negative, so a negative estimate says that q is off where the
+/// latents now are, not that they carry less than nothing. Minimised below zero, the term
+/// moves the latents further from where q was fitted, q's fit worsens and the estimate falls
+/// again: the loop that blew up one quickstart seed (docs/world_model.md).
+pub fn club_penalty(estimate: &Tensor) -> Result<Tensor> {
+    estimate.relu()
 }
 
 /// A uniformly random permutation of 0..n as a u32 index tensor, from a seeded RNG.
@@ -127,7 +158,7 @@ mod tests {
 
     fn trained_q() -> (Conditional, rand_chacha::ChaCha8Rng) {
         let params = Params::new(0);
-        let q = Conditional::new(params.builder(&Device::Cpu), DIM, Target::Gaussian(DIM), &[64, 64]).unwrap();
+        let q = Conditional::new(params.builder(&Device::Cpu), DIM, Target::Gaussian(DIM), &[64, 64], 1e-3).unwrap();
         let mut opt = Adam::new(params.vars(), AdamConfig { lr: 3e-3, ..Default::default() }).unwrap();
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
         for _ in 0..800 {
@@ -154,9 +185,47 @@ mod tests {
     }
 
     #[test]
+    fn gaussian_entropy_is_the_closed_form() {
+        let (q, mut rng) = trained_q();
+        let (x, _) = correlated(64, &mut rng);
+        // log q at the mean is -ln std - ln(2 pi) / 2, half a nat above minus the entropy.
+        let (mean, _) = q.gaussian(&x).unwrap();
+        let at_mean = q.log_prob_dims(&x, &mean).unwrap().to_vec2::<f32>().unwrap();
+        let entropy = q.entropy_dims(&x).unwrap().to_vec2::<f32>().unwrap();
+        for (h, l) in entropy.iter().flatten().zip(at_mean.iter().flatten()) {
+            assert!((h - (0.5 - l)).abs() < 1e-5, "entropy {h}, log q at the mean {l}");
+        }
+        // q fitted to N(rho x, 1 - rho^2): its entropy approaches that conditional's.
+        let truth = 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E * (1.0 - RHO * RHO)).ln();
+        let mean_h = entropy.iter().flatten().map(|&h| h as f64).sum::<f64>() / (64 * DIM) as f64;
+        assert!((mean_h - truth).abs() < 0.05, "entropy {mean_h}, closed form {truth}");
+    }
+
+    #[test]
+    fn club_penalty_stops_at_zero() {
+        let (q, mut rng) = trained_q();
+        let (x, y) = correlated(1024, &mut rng);
+        let x = candle_core::Var::from_tensor(&x).unwrap();
+        let perm = permutation(1024, &mut rng, &Device::Cpu).unwrap();
+        // On the pairs q was fitted to, the estimate is positive and the latents get a gradient.
+        let fitted = club(&q, &x, &y, &perm).unwrap();
+        assert!(fitted.to_scalar::<f32>().unwrap() > 1.0);
+        let grads = club_penalty(&fitted).unwrap().backward().unwrap();
+        assert!(grads.get(&x).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        // With y's sign flipped q is wrong everywhere: the estimate is negative, and
+        // minimising it further would only move x further from q's fit.
+        let off = club(&q, &x, &y.neg().unwrap(), &perm).unwrap();
+        assert!(off.to_scalar::<f32>().unwrap() < 0.0);
+        let penalty = club_penalty(&off).unwrap();
+        assert_eq!(penalty.to_scalar::<f32>().unwrap(), 0.0);
+        let grads = penalty.backward().unwrap();
+        assert_eq!(grads.get(&x).map_or(0.0, |g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()), 0.0);
+    }
+
+    #[test]
     fn categorical_conditional_learns_a_deterministic_map() {
         let params = Params::new(2);
-        let q = Conditional::new(params.builder(&Device::Cpu), 1, Target::Categorical(2), &[16]).unwrap();
+        let q = Conditional::new(params.builder(&Device::Cpu), 1, Target::Categorical(2), &[16], 1e-3).unwrap();
         let mut opt = Adam::new(params.vars(), AdamConfig { lr: 1e-2, ..Default::default() }).unwrap();
         let x = Tensor::new(&[[-1f32], [1.0], [-2.0], [2.0]], &Device::Cpu).unwrap();
         let y = Tensor::new(&[[1f32, 0.0], [0.0, 1.0], [1.0, 0.0], [0.0, 1.0]], &Device::Cpu).unwrap();

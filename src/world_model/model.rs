@@ -4,7 +4,8 @@
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t)),
 //!
-//! the maximised terms by Barber-Agakov, the minimised ones by CLUB ([`super::mi`]). The
+//! the maximised terms by Barber-Agakov, the minimised ones by CLUB clamped at zero
+//! ([`super::mi::club_penalty`]). The
 //! conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -14,7 +15,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, fit_loss, permutation, Conditional, Target};
+use super::mi::{barber_agakov, club, club_penalty, fit_loss, permutation, Conditional, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -77,7 +78,7 @@ impl WorldModel {
             if stoch == 0 {
                 return Ok(None);
             }
-            Conditional::new(vb.pp(name), stoch + cond, target, h).map(Some)
+            Conditional::new(vb.pp(name), stoch + cond, target, h, self.cfg.estimator_min_std).map(Some)
         };
         let (mi_a, mi_r) = (self.cfg.lambda_a > 0.0, self.cfg.lambda_r > 0.0);
         Ok(Estimators {
@@ -190,7 +191,7 @@ impl WorldModel {
                 est_loss = (est_loss + fit_loss(q, &input, y)?)?;
                 let value = if maximise { barber_agakov(q, &input, y)? } else { club(q, &input, y, &perm)? };
                 m.insert(name.into(), value.to_scalar()?);
-                let signed = if maximise { value.neg()? } else { value };
+                let signed = if maximise { value.neg()? } else { club_penalty(&value)? };
                 total = (total + (signed * lambda)?)?;
             }
             m.insert("estimator_fit".into(), est_loss.to_scalar()?);
