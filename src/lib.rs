@@ -6,6 +6,7 @@ pub mod alloc;
 pub mod bench;
 pub mod cip;
 pub mod config;
+pub mod dense;
 pub mod encoder;
 pub mod env;
 pub mod error;

@@ -64,16 +64,10 @@ impl Mlp {
 }
 
 impl Module for Mlp {
+    /// Each layer, with its activation, is one fused op on the CPU ([`crate::dense`]).
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let last = self.layers.len() - 1;
-        self.layers.iter().enumerate().try_fold(x.clone(), |h, (i, l)| {
-            let h = l.forward(&h)?;
-            if i < last {
-                self.act.apply(&h)
-            } else {
-                Ok(h)
-            }
-        })
+        self.layers.iter().enumerate().try_fold(x.clone(), |h, (i, l)| crate::dense::dense(&h, l.weight(), l.bias(), (i < last).then_some(self.act)))
     }
 }
 
