@@ -8,8 +8,11 @@
 //!   expectation.
 //! - [`club`], for the terms that are minimised: I(X; Y) <= E_p(x,y)[log q(y|x)] -
 //!   E_p(x)p(y)[log q(y|x)] (Cheng et al. 2020), the second expectation taken over y
-//!   shuffled within the batch. For a conditional MI I(Y; X | C), C is part of q's input and
-//!   only y is shuffled.
+//!   shuffled within the batch ([`shuffled`]). For a conditional MI I(Y; X | C), C is part
+//!   of q's input, and the negatives must come from p(y | c), not p(y): a shuffled y breaks
+//!   its tie to c as well, and the estimate then counts what C alone says about Y, which no
+//!   change to X can remove. So the negatives are drawn from a second conditional
+//!   q_c(y | c), fitted like the others ([`Conditional::sample`]).
 //!
 //! On a pair of standard Gaussians with correlation rho, I = -log(1 - rho^2) / 2. With q
 //! the exact conditional N(rho x, 1 - rho^2), Barber-Agakov is tight, and CLUB equals
@@ -21,6 +24,7 @@ use candle_nn::VarBuilder;
 use rand::seq::SliceRandom;
 
 use crate::nn::{log_softmax, softplus, Act, Mlp};
+use crate::train::noise::Noise;
 
 /// What y is: a real vector (Gaussian q) or a one-hot discrete value (categorical q).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -79,6 +83,26 @@ impl Conditional {
         }
     }
 
+    /// One draw y ~ q(. | x) per row, detached, from the seeded `noise`: mean + std eps for
+    /// a Gaussian, a one-hot Gumbel-max draw for a categorical.
+    pub fn sample(&self, x: &Tensor, noise: &mut Noise) -> Result<Tensor> {
+        let x = x.detach();
+        match self.target {
+            Target::Gaussian(_) => {
+                let (mean, std) = self.gaussian(&x)?;
+                let eps = noise.normal(mean.shape(), x.device())?;
+                mean + (std * eps)?
+            }
+            Target::Categorical(_) => {
+                let logits = self.net.forward(&x)?;
+                let u = noise.uniform(logits.shape(), x.device())?.clamp(1e-12, 1.0)?;
+                let scores = (log_softmax(&logits)? - u.log()?.neg()?.log()?)?;
+                scores.broadcast_eq(&scores.max_keepdim(D::Minus1)?)?.to_dtype(candle_core::DType::F32)
+            }
+        }
+        .map(|t| t.detach())
+    }
+
     /// A Gaussian q's mean and std.
     fn gaussian(&self, x: &Tensor) -> Result<(Tensor, Tensor)> {
         let out = self.net.forward(x)?;
@@ -108,11 +132,17 @@ pub fn barber_agakov(q: &Conditional, x: &Tensor, y: &Tensor) -> Result<Tensor> 
     q.log_prob(x, y)?.mean(0)
 }
 
-/// CLUB upper bound: E[log q(y|x)] - E[log q(y_perm|x)], `perm` a permutation of the rows.
-pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, perm: &Tensor) -> Result<Tensor> {
+/// CLUB upper bound: E[log q(y|x)] - E[log q(y_neg|x)], the negatives y_neg drawn
+/// independently of x given whatever x conditions on ([`shuffled`], [`Conditional::sample`]).
+pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, negatives: &Tensor) -> Result<Tensor> {
     let joint = q.log_prob(x, y)?.mean(0)?;
-    let shuffled = q.log_prob(x, &y.index_select(perm, 0)?)?.mean(0)?;
-    joint - shuffled
+    let independent = q.log_prob(x, negatives)?.mean(0)?;
+    joint - independent
+}
+
+/// The rows of y in the order of `perm`: negatives from the marginal p(y).
+pub fn shuffled(y: &Tensor, perm: &Tensor) -> Result<Tensor> {
+    y.index_select(perm, 0)
 }
 
 /// What the model minimises for a CLUB term: the estimate clamped at zero. A mutual
@@ -176,12 +206,63 @@ mod tests {
         let (x, y) = correlated(8192, &mut rng);
         let lower = entropy_y + barber_agakov(&q, &x, &y).unwrap().to_scalar::<f32>().unwrap() as f64;
         let perm = permutation(8192, &mut rng, &Device::Cpu).unwrap();
-        let upper = club(&q, &x, &y, &perm).unwrap().to_scalar::<f32>().unwrap() as f64;
+        let upper = club(&q, &x, &y, &shuffled(&y, &perm).unwrap()).unwrap().to_scalar::<f32>().unwrap() as f64;
         let club_at_optimum = RHO * RHO / (1.0 - RHO * RHO) * DIM as f64;
         assert!(lower <= truth + 0.02, "Barber-Agakov {lower} above the truth {truth}");
         assert!(truth - lower < 0.1, "Barber-Agakov {lower} not within 0.1 of {truth}");
         assert!(upper >= truth, "CLUB {upper} below the truth {truth}");
         assert!((upper - club_at_optimum).abs() < 0.1 * DIM as f64, "CLUB {upper}, closed form {club_at_optimum}");
+    }
+
+    #[test]
+    fn conditional_club_draws_its_negatives_given_the_condition() {
+        // c ~ N(0, 1), y = c + e1 / 2, z = c + e2 / 2: z says nothing about y given c, so
+        // I(Y; Z | C) = 0, while I(Y; C) = ln(5) / 2.
+        let draw = |n: usize, rng: &mut rand_chacha::ChaCha8Rng| {
+            let mut zc = Vec::with_capacity(2 * n);
+            let mut c = Vec::with_capacity(n);
+            let mut y = Vec::with_capacity(n);
+            for _ in 0..n {
+                let (ci, e1, e2): (f64, f64, f64) = (StandardNormal.sample(rng), StandardNormal.sample(rng), StandardNormal.sample(rng));
+                zc.extend([(ci + 0.5 * e2) as f32, ci as f32]);
+                c.push(ci as f32);
+                y.push((ci + 0.5 * e1) as f32);
+            }
+            let t = |v: Vec<f32>, d: usize| Tensor::from_vec(v, (n, d), &Device::Cpu).unwrap();
+            (t(zc, 2), t(c, 1), t(y, 1))
+        };
+        let params = Params::new(4);
+        let q = Conditional::new(params.builder(&Device::Cpu).pp("q"), 2, Target::Gaussian(1), &[64, 64], 1e-3).unwrap();
+        let q_c = Conditional::new(params.builder(&Device::Cpu).pp("q_c"), 1, Target::Gaussian(1), &[64, 64], 1e-3).unwrap();
+        let mut opt = Adam::new(params.vars(), AdamConfig { lr: 3e-3, ..Default::default() }).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        for _ in 0..800 {
+            let (zc, c, y) = draw(256, &mut rng);
+            let loss = (fit_loss(&q, &zc, &y).unwrap() + fit_loss(&q_c, &c, &y).unwrap()).unwrap();
+            opt.step(&loss.backward().unwrap()).unwrap();
+        }
+        let (zc, c, y) = draw(8192, &mut rng);
+        let mut noise = Noise::new(6);
+        let conditional = club(&q, &zc, &y, &q_c.sample(&c, &mut noise).unwrap()).unwrap().to_scalar::<f32>().unwrap();
+        assert!(conditional.abs() < 0.1, "conditional CLUB {conditional}, truth 0");
+        // Shuffled negatives break y's tie to c too, and count I(Y; C) with it.
+        let perm = permutation(8192, &mut rng, &Device::Cpu).unwrap();
+        let marginal = club(&q, &zc, &y, &shuffled(&y, &perm).unwrap()).unwrap().to_scalar::<f32>().unwrap();
+        assert!(marginal > 1.0, "shuffled CLUB {marginal}");
+    }
+
+    #[test]
+    fn categorical_samples_follow_the_conditional() {
+        let params = Params::new(7);
+        let q = Conditional::new(params.builder(&Device::Cpu), 1, Target::Categorical(3), &[8], 1e-3).unwrap();
+        let x = Tensor::zeros((4000, 1), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let p = log_softmax(&q.net.forward(&x.narrow(0, 0, 1).unwrap()).unwrap()).unwrap().exp().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let draws = q.sample(&x, &mut Noise::new(8)).unwrap();
+        assert_eq!(draws.sum(1).unwrap().to_vec1::<f32>().unwrap(), vec![1.0; 4000], "one-hot rows");
+        let freq = (draws.sum(0).unwrap() / 4000.0).unwrap().to_vec1::<f32>().unwrap();
+        for (f, p) in freq.iter().zip(&p) {
+            assert!((f - p).abs() < 0.03, "frequencies {freq:?}, probabilities {p:?}");
+        }
     }
 
     #[test]
@@ -208,13 +289,14 @@ mod tests {
         let x = candle_core::Var::from_tensor(&x).unwrap();
         let perm = permutation(1024, &mut rng, &Device::Cpu).unwrap();
         // On the pairs q was fitted to, the estimate is positive and the latents get a gradient.
-        let fitted = club(&q, &x, &y, &perm).unwrap();
+        let fitted = club(&q, &x, &y, &shuffled(&y, &perm).unwrap()).unwrap();
         assert!(fitted.to_scalar::<f32>().unwrap() > 1.0);
         let grads = club_penalty(&fitted).unwrap().backward().unwrap();
         assert!(grads.get(&x).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
         // With y's sign flipped q is wrong everywhere: the estimate is negative, and
         // minimising it further would only move x further from q's fit.
-        let off = club(&q, &x, &y.neg().unwrap(), &perm).unwrap();
+        let flipped = y.neg().unwrap();
+        let off = club(&q, &x, &flipped, &shuffled(&flipped, &perm).unwrap()).unwrap();
         assert!(off.to_scalar::<f32>().unwrap() < 0.0);
         let penalty = club_penalty(&off).unwrap();
         assert_eq!(penalty.to_scalar::<f32>().unwrap(), 0.0);

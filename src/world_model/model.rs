@@ -4,8 +4,8 @@
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t)),
 //!
-//! the maximised terms by Barber-Agakov, the minimised ones by CLUB clamped at zero
-//! ([`super::mi::club_penalty`]). The
+//! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
+//! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]). The
 //! conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -15,7 +15,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, club_penalty, fit_loss, permutation, Conditional, Target};
+use super::mi::{barber_agakov, club, club_penalty, fit_loss, Conditional, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -30,12 +30,17 @@ const REWARD_IRRELEVANT: &[usize] = &[AN, NN];
 /// Losses and estimates of one update, each term on its own.
 pub type Metrics = BTreeMap<String, f32>;
 
-/// The four variational conditionals of the MI terms, each present where its inputs exist.
+/// The four variational conditionals of the MI terms, each present where its inputs exist,
+/// and for each conditional CLUB term the q(y | c) its negatives are drawn from.
 pub struct Estimators {
     action_ctrl: Option<Conditional>,
     action_unctrl: Option<Conditional>,
     reward_rel: Option<Conditional>,
     reward_irr: Option<Conditional>,
+    /// q(a_t-1 | s_t-1), for the negatives of CLUB(a_t-1; z_nr, z_nn | s_t-1).
+    action_given_state: Option<Conditional>,
+    /// q(r_t | s^r_t), for the negatives of CLUB(r_t; z_an, z_nn | s^r_t).
+    reward_given_sr: Option<Conditional>,
 }
 
 pub struct WorldModel {
@@ -81,11 +86,16 @@ impl WorldModel {
             Conditional::new(vb.pp(name), stoch + cond, target, h, self.cfg.estimator_min_std).map(Some)
         };
         let (mi_a, mi_r) = (self.cfg.lambda_a > 0.0, self.cfg.lambda_r > 0.0);
+        let (unctrl, irr, sr) = (r.stoch_dim(UNCONTROLLABLE), r.stoch_dim(REWARD_IRRELEVANT), r.feature_dim(REWARD_RELEVANT));
+        // The baselines read only the condition; they exist where their CLUB term does.
+        let baseline = |name: &str, on: bool, cond: usize, target| if on { make(name, cond, 0, target) } else { Ok(None) };
         Ok(Estimators {
             action_ctrl: if mi_a { make("action_ctrl", r.stoch_dim(CONTROLLABLE), full, action)? } else { None },
-            action_unctrl: if mi_a { make("action_unctrl", r.stoch_dim(UNCONTROLLABLE), full, action)? } else { None },
+            action_unctrl: if mi_a { make("action_unctrl", unctrl, full, action)? } else { None },
             reward_rel: if mi_r { make("reward_rel", r.stoch_dim(REWARD_RELEVANT), 0, Target::Gaussian(1))? } else { None },
-            reward_irr: if mi_r { make("reward_irr", r.stoch_dim(REWARD_IRRELEVANT), r.feature_dim(REWARD_RELEVANT), Target::Gaussian(1))? } else { None },
+            reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
+            action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
+            reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
         })
     }
 
@@ -175,23 +185,35 @@ impl WorldModel {
             let a_prev = Tensor::cat(&prev_actions[1..], 0)?;
             let r_t = rewards.narrow(0, b, (t - 1) * b)?.unsqueeze(1)?;
             let sr_t = sr.narrow(0, b, (t - 1) * b)?.detach();
-            let perm = permutation((t - 1) * b, &mut noise.rng, x.device())?;
-            let terms: [(&Option<Conditional>, &[usize], Option<&Tensor>, &Tensor, bool, f64, &str); 4] = [
-                (&est.action_ctrl, CONTROLLABLE, Some(&prev_full), &a_prev, true, self.cfg.lambda_a, "mi_action_ctrl"),
-                (&est.action_unctrl, UNCONTROLLABLE, Some(&prev_full), &a_prev, false, self.cfg.lambda_a, "mi_action_unctrl"),
-                (&est.reward_rel, REWARD_RELEVANT, None, &r_t, true, self.cfg.lambda_r, "mi_reward_rel"),
-                (&est.reward_irr, REWARD_IRRELEVANT, Some(&sr_t), &r_t, false, self.cfg.lambda_r, "mi_reward_irr"),
+            // A maximised term has no baseline; a minimised one draws its negatives from its
+            // baseline q(y | c) ([`super::mi`]).
+            let terms: [(&Option<Conditional>, &[usize], Option<&Tensor>, &Tensor, Option<&Option<Conditional>>, f64, &str); 4] = [
+                (&est.action_ctrl, CONTROLLABLE, Some(&prev_full), &a_prev, None, self.cfg.lambda_a, "mi_action_ctrl"),
+                (&est.action_unctrl, UNCONTROLLABLE, Some(&prev_full), &a_prev, Some(&est.action_given_state), self.cfg.lambda_a, "mi_action_unctrl"),
+                (&est.reward_rel, REWARD_RELEVANT, None, &r_t, None, self.cfg.lambda_r, "mi_reward_rel"),
+                (&est.reward_irr, REWARD_IRRELEVANT, Some(&sr_t), &r_t, Some(&est.reward_given_sr), self.cfg.lambda_r, "mi_reward_irr"),
             ];
-            for (q, blocks, cond, y, maximise, lambda, name) in terms {
+            for (q, blocks, cond, y, baseline, lambda, name) in terms {
                 let (Some(q), Some(z)) = (q, self.stacked(later, blocks, true)?) else { continue };
                 let input = match cond {
                     Some(c) => Tensor::cat(&[&z, c], D::Minus1)?,
                     None => z,
                 };
                 est_loss = (est_loss + fit_loss(q, &input, y)?)?;
-                let value = if maximise { barber_agakov(q, &input, y)? } else { club(q, &input, y, &perm)? };
-                m.insert(name.into(), value.to_scalar()?);
-                let signed = if maximise { value.neg()? } else { club_penalty(&value)? };
+                let signed = match (baseline, cond) {
+                    (None, _) => {
+                        let value = barber_agakov(q, &input, y)?;
+                        m.insert(name.into(), value.to_scalar()?);
+                        value.neg()?
+                    }
+                    (Some(Some(q_c)), Some(c)) => {
+                        est_loss = (est_loss + fit_loss(q_c, c, y)?)?;
+                        let value = club(q, &input, y, &q_c.sample(c, noise)?)?;
+                        m.insert(name.into(), value.to_scalar()?);
+                        club_penalty(&value)?
+                    }
+                    _ => unreachable!("every CLUB term is conditional and has its baseline"),
+                };
                 total = (total + (signed * lambda)?)?;
             }
             m.insert("estimator_fit".into(), est_loss.to_scalar()?);
