@@ -4,15 +4,16 @@
 //! candle runs a `Linear` and its activation as four ops, each with its own buffer and pass
 //! (the product, the broadcast bias, the activation), and the backward as more (ReLU's alone
 //! is a zero tensor, a comparison, a cast and a product). Here the bias is the product's
-//! starting value, the activation is applied in place, and the backward is one op: the
-//! activation's gradient, then dW = g^T x, db = sum_n g and dx = g W. The weight gradients
+//! starting value, the activation is applied in place (ELU's exponential by a polynomial
+//! that vectorises; libm's expm1 was a fifth of a SAC update), and the backward is the
+//! activation's gradient in one pass, then dW = g^T x, db = sum_n g and dx = g W. The weight gradients
 //! are skipped when W tracks no gradient (a critic the actor's step reads through,
 //! [`crate::nn::Mlp::frozen`]), dx when x tracks none.
 //!
 //! ELU's gradient is read off its output: for x < 0, d elu(x)/dx = exp(x) = y + 1. On other
 //! devices, dtypes or activations the layer is candle's own ops.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 
 use crate::nn::Act;
@@ -106,15 +107,17 @@ impl CustomOp3 for DenseOp {
         let (x, w, b) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?, f32_slice(s3, l3, self.name())?);
         let (n, i) = l1.shape().dims2()?;
         let o = l2.shape().dims2()?.0;
-        let mut y: Vec<f32> = b.iter().copied().cycle().take(n * o).collect();
+        let mut y = Vec::with_capacity(n * o);
+        for _ in 0..n {
+            y.extend_from_slice(b);
+        }
         // x (N, I) . W^T (I, O): W^T's rows are W's columns.
         matmul(&mut y, true, (n, o, i), x, (i, 1), w, (1, i));
         match self.act {
             Some(Act::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
             Some(Act::Elu) => y.iter_mut().for_each(|v| {
-                if *v < 0.0 {
-                    *v = v.exp_m1()
-                }
+                let neg = expm1_nonpositive(v.min(0.0));
+                *v = if *v > 0.0 { *v } else { neg };
             }),
             Some(Act::Tanh) => candle_core::bail!("fast-dense: tanh goes through candle's ops"),
             None => {}
@@ -123,67 +126,57 @@ impl CustomOp3 for DenseOp {
     }
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _b: &Tensor, y: &Tensor, dy: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (want_w, want_x) = (w.track_op(), x.track_op());
-        let (n, i) = x.dims2()?;
-        let o = w.dim(0)?;
-        let op = DenseBackward { act: self.act, want_w, want_x };
-        let all = x.apply_op3_no_bwd(w, &Tensor::cat(&[&dy.contiguous()?.flatten_all()?, &y.flatten_all()?], 0)?, &op)?;
-        let mut at = 0;
-        let mut take = |len: usize, shape: Shape| -> Result<Tensor> {
-            let t = all.narrow(0, at, len)?.reshape(shape)?;
-            at += len;
-            Ok(t)
+        // g: the gradient before the activation.
+        let g = match self.act {
+            Some(act) => dy.contiguous()?.apply_op2_no_bwd(y, &ActGrad { act })?,
+            None => dy.clone(),
         };
-        let dw = if want_w { Some(take(o * i, Shape::from((o, i)))?) } else { None };
-        let db = if want_w { Some(take(o, Shape::from(o))?) } else { None };
-        let dx = if want_x { Some(take(n * i, Shape::from((n, i)))?) } else { None };
+        let (dw, db) = if w.track_op() { (Some(g.t()?.matmul(x)?), Some(g.sum(0)?)) } else { (None, None) };
+        let dx = if x.track_op() { Some(g.matmul(w)?) } else { None };
         Ok((dx, dw, db))
     }
 }
 
-/// The backward op: operands x (N, I), W (O, I) and [dy, y] flattened; the result is
-/// [dW, db, dx], each where asked for, flattened.
-struct DenseBackward {
-    act: Option<Act>,
-    want_w: bool,
-    want_x: bool,
+/// (output gradient, activation output) -> the gradient before the activation, read off
+/// the output: ReLU passes it where y > 0; ELU too, and scales it by y + 1 elsewhere.
+struct ActGrad {
+    act: Act,
 }
 
-impl CustomOp3 for DenseBackward {
+impl CustomOp2 for ActGrad {
     fn name(&self) -> &'static str {
-        "fast-dense-backward"
+        "fast-dense-act-grad"
     }
 
-    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, s3: &CpuStorage, l3: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (x, w, dy_y) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?, f32_slice(s3, l3, self.name())?);
-        let (n, i) = l1.shape().dims2()?;
-        let o = l2.shape().dims2()?.0;
-        let (dy, y) = dy_y.split_at(n * o);
-        // g: the gradient before the activation.
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (dy, y) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
         let g: Vec<f32> = match self.act {
-            Some(Act::Relu) => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { 0.0 }).collect(),
-            Some(Act::Elu) => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { d * (y + 1.0) }).collect(),
-            _ => dy.to_vec(),
+            Act::Relu => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { 0.0 }).collect(),
+            Act::Elu => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { d * (y + 1.0) }).collect(),
+            Act::Tanh => candle_core::bail!("fast-dense: tanh goes through candle's ops"),
         };
-        let len = if self.want_w { o * i + o } else { 0 } + if self.want_x { n * i } else { 0 };
-        let mut out = vec![0f32; len];
-        let mut rest = out.as_mut_slice();
-        if self.want_w {
-            let (dw, tail) = rest.split_at_mut(o * i);
-            // g^T (O, N) . x (N, I).
-            matmul(dw, false, (o, i, n), &g, (1, o), x, (i, 1));
-            let (db, tail) = tail.split_at_mut(o);
-            for row in g.chunks_exact(o) {
-                db.iter_mut().zip(row).for_each(|(s, v)| *s += v);
-            }
-            rest = tail;
-        }
-        if self.want_x {
-            // g (N, O) . W (O, I).
-            matmul(rest, false, (n, i, o), &g, (o, 1), w, (i, 1));
-        }
-        Ok((CpuStorage::F32(out), Shape::from(len)))
+        Ok((CpuStorage::F32(g), l1.shape().clone()))
     }
+}
+
+/// e^x - 1 for x <= 0 in f32, branch-free so that it vectorises: x = k ln 2 + r with
+/// |r| <= ln 2 / 2 (Cody and Waite's two-part ln 2), e^r - 1 by its Taylor polynomial to
+/// r^8, and e^x - 1 = 2^k (e^r - 1) + (2^k - 1), which keeps its precision near 0 too.
+/// Arguments below -87 give e^-87 - 1.
+#[inline(always)]
+fn expm1_nonpositive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_359_4;
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    let x = x.max(-87.0);
+    let k = (x * std::f32::consts::LOG2_E).round();
+    let r = (x - k * LN2_HI) - k * LN2_LO;
+    // (e^r - 1) / r = sum_j r^j / (j + 1)!, j = 0..7.
+    let mut p = 1.0 / 40_320.0;
+    for c in [5_040.0, 720.0, 120.0, 24.0, 6.0, 2.0, 1.0] {
+        p = p * r + 1.0 / c;
+    }
+    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
+    scale * (r * p) + (scale - 1.0)
 }
 
 #[cfg(test)]
@@ -191,6 +184,15 @@ mod tests {
     use super::*;
     use crate::train::noise::Noise;
     use candle_core::{Device, Var};
+
+    #[test]
+    fn expm1_matches_libm() {
+        for i in 0..=100_000 {
+            let x = -90.0 * i as f32 / 100_000.0;
+            let (ours, libm) = (expm1_nonpositive(x), x.max(-87.0).exp_m1());
+            assert!((ours - libm).abs() <= 4.0 * f32::EPSILON * libm.abs(), "x = {x}: {ours} vs {libm}");
+        }
+    }
 
     /// Forward values and every gradient of a loss through the layer, ours against candle's.
     #[test]
