@@ -13,9 +13,10 @@
 //! ELU's gradient is read off its output: for x < 0, d elu(x)/dx = exp(x) = y + 1. On other
 //! devices, dtypes or activations the layer is candle's own ops.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
 
+use crate::encoder::conv::f32_slice;
 use crate::nn::Act;
 
 /// y = act(x W^T + b) for x (..., I), W (O, I), b (O).
@@ -85,12 +86,6 @@ fn matmul(dst: &mut [f32], accumulate: bool, (m, n, k): (usize, usize, usize), l
             parallelism(),
         )
     }
-}
-
-fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {:?}", s.dtype()) };
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{what}: input must be contiguous") };
-    Ok(&data[start..end])
 }
 
 /// The forward op: operands x (N, I), W (O, I), b (O).
