@@ -84,8 +84,10 @@ impl PixelLearner {
         Ok(files)
     }
 
-    /// Load the optimiser moments of checkpoint `dir` (after [`PixelLearner::restore_weights`]).
-    fn restore_optimisers(&mut self, dir: &std::path::Path) -> Result<()> {
+    /// Load what only training needs from checkpoint `dir` (after
+    /// [`PixelLearner::restore_weights`]): the MI estimators and every optimiser's moments.
+    fn restore_training_state(&mut self, dir: &std::path::Path) -> Result<()> {
+        checkpoint::restore(&self.wm.estimator_params, &checkpoint::read(dir, "estimators")?, dir)?;
         self.wm.opt.load_state(&checkpoint::read(dir, "world_model_adam")?)?;
         self.wm.estimator_opt.load_state(&checkpoint::read(dir, "estimators_adam")?)?;
         if let Some(ac) = self.ac.as_mut() {
@@ -98,9 +100,9 @@ impl PixelLearner {
         Ok(())
     }
 
-    /// Load the weights of checkpoint `dir` (not the optimiser state).
+    /// Load the weights that acting, evaluating and probing use from checkpoint `dir`.
     pub fn restore_weights(&self, dir: &std::path::Path) -> Result<()> {
-        let mut pairs = vec![("world_model", &self.wm.params), ("estimators", &self.wm.estimator_params)];
+        let mut pairs = vec![("world_model", &self.wm.params)];
         if let Some(ac) = &self.ac {
             pairs.extend([("actor", &ac.actor_params), ("value", &ac.value.params), ("value_target", &ac.value.target_params)]);
             if ac.inverse_opt.is_some() {
@@ -179,7 +181,7 @@ impl<'a> PixelRun<'a> {
             };
             let parse_err = |e: serde_json::Error| Error::Msg(format!("{}: {e}", dir.display()));
             learner.restore_weights(&dir)?;
-            learner.restore_optimisers(&dir)?;
+            learner.restore_training_state(&dir)?;
             let counters: Counters = serde_json::from_value(field("counters")?).map_err(parse_err)?;
             if let Some(ac) = learner.ac.as_mut() {
                 ac.updates = serde_json::from_value(field("actor_critic_updates")?).map_err(parse_err)?;
