@@ -4,7 +4,11 @@
 //! copy). Step t of an episode holds the frame o_t,
 //! the action that led to it a_t-1 (zeros at t = 0), the reward of that transition r_t
 //! (0 at t = 0), and whether o_t is terminal. Windows of T steps are drawn inside one
-//! episode, so they never cross an episode boundary. Memory is bounded: past `capacity`
+//! episode, so they never cross an episode boundary. An episode that terminated in fewer
+//! than T frames gives one window: the whole episode, then its terminal frame repeated as an
+//! absorbing state (no action, reward 0, continuation 0). Without it the episodes that end
+//! soonest, which on `cartpole_factors` are most random ones and all of a policy that
+//! pushes one way, would never reach the model. Memory is bounded: past `capacity`
 //! frames, the oldest finished episodes are dropped. The buffer saves to and loads from one
 //! safetensors file.
 
@@ -136,8 +140,18 @@ impl SequenceReplay {
 
     /// Number of windows of `length` steps, over all episodes.
     pub fn windows(&self, length: usize) -> usize {
-        let fl = self.frame_len();
-        self.episodes.iter().map(|e| (e.len(fl) + 1).saturating_sub(length)).sum()
+        self.episodes.iter().map(|e| self.windows_of(e, length)).sum()
+    }
+
+    /// Windows of `length` frames in one episode: one per start inside it, or one padded
+    /// window for a terminated episode that is shorter.
+    fn windows_of(&self, e: &Episode, length: usize) -> usize {
+        let n = e.len(self.frame_len());
+        if n >= length {
+            n + 1 - length
+        } else {
+            usize::from(e.terminal)
+        }
     }
 
     /// `batch` windows of `length` steps, uniformly over all windows.
@@ -155,7 +169,7 @@ impl SequenceReplay {
                 .episodes
                 .iter()
                 .find_map(|e| {
-                    let n = (e.len(fl) + 1).saturating_sub(length);
+                    let n = self.windows_of(e, length);
                     if k < n {
                         Some((e, k))
                     } else {
@@ -164,13 +178,21 @@ impl SequenceReplay {
                     }
                 })
                 .expect("k < total");
-            let end = start + length;
-            obs.extend_from_slice(&ep.frames[start * fl..end * fl]);
-            actions.extend_from_slice(&ep.prev_actions[start * a..end * a]);
-            rewards.extend_from_slice(&ep.rewards[start..end]);
             let last = ep.len(fl) - 1;
-            cont.extend((start..end).map(|t| if ep.terminal && t == last { 0f32 } else { 1.0 }));
-            first.extend((start..end).map(|t| if t == 0 { 1f32 } else { 0.0 }));
+            for t in start..start + length {
+                // Past the last frame (padded windows only): the terminal frame, absorbing.
+                let (i, padded) = (t.min(last), t > last);
+                obs.extend_from_slice(&ep.frames[i * fl..(i + 1) * fl]);
+                if padded {
+                    actions.extend(std::iter::repeat_n(0f32, a));
+                    rewards.push(0.0);
+                } else {
+                    actions.extend_from_slice(&ep.prev_actions[i * a..(i + 1) * a]);
+                    rewards.push(ep.rewards[i]);
+                }
+                cont.push(if ep.terminal && i == last { 0f32 } else { 1.0 });
+                first.push(if t == 0 { 1f32 } else { 0.0 });
+            }
         }
         let shape: Vec<usize> = [batch, length].iter().chain(&self.obs_shape).copied().collect();
         Ok(Batch {
@@ -262,24 +284,47 @@ mod tests {
 
     #[test]
     fn windows_never_cross_an_episode_boundary() {
+        // Episodes 0 and 2 terminate (4 and 2 frames), 1 and 3 are long and still open.
         let r = filled(&[3, 9, 1, 12], 1000);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let b = r.sample(64, 5, &mut rng, &Device::Cpu).unwrap();
+        let b = r.sample(256, 5, &mut rng, &Device::Cpu).unwrap();
         let obs = b.obs.to_dtype(DType::F32).unwrap().to_vec3::<f32>().unwrap();
         let first = b.first.to_vec2::<f32>().unwrap();
         let actions = b.prev_actions.to_vec3::<f32>().unwrap();
+        let cont = b.cont.to_vec2::<f32>().unwrap();
+        let rewards = b.rewards.to_vec2::<f32>().unwrap();
+        let mut drawn = [0usize; 4];
         for (i, seq) in obs.iter().enumerate() {
             let id = seq[0][0];
-            assert!(id == 1.0 || id == 3.0, "episodes shorter than the window are never drawn");
+            drawn[id as usize] += 1;
+            let last = [3.0, 9.0, 1.0, 12.0][id as usize];
             for (t, frame) in seq.iter().enumerate() {
                 assert_eq!(frame[0], id, "window {i} crosses into another episode");
-                if t > 0 {
+                let padded = t > 0 && frame[1] == seq[t - 1][1];
+                if t > 0 && !padded {
                     assert_eq!(frame[1], seq[t - 1][1] + 1.0);
                 }
-                assert_eq!(first[i][t] == 1.0, frame[1] == 0.0);
-                assert_eq!(actions[i][t][0], frame[1], "the action stored with a frame is the one that led to it");
+                assert_eq!(first[i][t] == 1.0, t == 0 && frame[1] == 0.0);
+                if padded {
+                    assert!(id == 0.0 || id == 2.0, "only terminated short episodes are padded");
+                    assert_eq!(frame[1], last, "the padding repeats the terminal frame");
+                    assert_eq!((actions[i][t][0], rewards[i][t], cont[i][t]), (0.0, 0.0, 0.0), "the padding is absorbing");
+                } else {
+                    assert_eq!(actions[i][t][0], frame[1], "the action stored with a frame is the one that led to it");
+                    assert_eq!(cont[i][t] == 0.0, id % 2.0 == 0.0 && frame[1] == last, "only the terminal frame ends");
+                }
             }
         }
+        // One padded window each for the short episodes; 9 - 5 + 2 and 12 - 5 + 2 for the others.
+        let expected = [1.0, 6.0, 1.0, 9.0].map(|w| w / 17.0 * 256.0);
+        for (got, want) in drawn.iter().zip(expected) {
+            assert!((*got as f64 - want).abs() < 4.0 * want.sqrt() + 1.0, "windows drawn {drawn:?}, expected {expected:?}");
+        }
+        // An open episode shorter than the window is never drawn: it may still grow.
+        let mut open = SequenceReplay::new(&[2], 1, 100);
+        open.start_episode(0, &[0, 0]).unwrap();
+        open.add_step(0, &[1.0], 0.5, &[0, 1], false).unwrap();
+        assert!(open.sample(1, 5, &mut rng, &Device::Cpu).is_err());
     }
 
     #[test]
