@@ -158,7 +158,7 @@ impl SequenceReplay {
     pub fn sample(&self, batch: usize, length: usize, rng: &mut impl Rng, device: &Device) -> Result<Batch> {
         let total = self.windows(length);
         if total == 0 {
-            return Err(Error::Msg(format!("replay: no episode has {length} frames yet")));
+            return Err(Error::Msg(format!("replay: no episode has {length} frames or has terminated yet")));
         }
         let (fl, a) = (self.frame_len(), self.action_dim);
         let mut obs = Vec::with_capacity(batch * length * fl);
@@ -284,7 +284,7 @@ mod tests {
 
     #[test]
     fn windows_never_cross_an_episode_boundary() {
-        // Episodes 0 and 2 terminate (4 and 2 frames), 1 and 3 are long and still open.
+        // Episodes 0 and 2 terminate (4 and 2 frames); 1 and 3 (10 and 13 frames) never do.
         let r = filled(&[3, 9, 1, 12], 1000);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let b = r.sample(256, 5, &mut rng, &Device::Cpu).unwrap();
@@ -315,7 +315,7 @@ mod tests {
                 }
             }
         }
-        // One padded window each for the short episodes; 9 - 5 + 2 and 12 - 5 + 2 for the others.
+        // One padded window each for the short episodes; 10 - 5 + 1 and 13 - 5 + 1 for the others.
         let expected = [1.0, 6.0, 1.0, 9.0].map(|w| w / 17.0 * 256.0);
         for (got, want) in drawn.iter().zip(expected) {
             assert!((*got as f64 - want).abs() < 4.0 * want.sqrt() + 1.0, "windows drawn {drawn:?}, expected {expected:?}");
