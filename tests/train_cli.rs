@@ -157,3 +157,29 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     assert!(bytes.starts_with(b"GIF89a") && whole.join("videos").read_dir().unwrap().count() == 1);
     std::fs::remove_dir_all(base).ok();
 }
+
+#[test]
+fn sigterm_during_pretraining_stops_there_and_the_resumed_run_matches() {
+    let base = std::env::temp_dir().join(format!("cip-pretrain-{}", std::process::id()));
+    let (whole, stopped) = (base.join("whole"), base.join("stopped"));
+    const PRETRAIN: usize = 300;
+    let pretrain = format!("train.pretrain={PRETRAIN}");
+    let out = train_agent(&whole).args(["--set", &pretrain]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+
+    let mut child = train_agent(&stopped).args(["--set", &pretrain]).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    let mut lines = std::io::BufRead::lines(std::io::BufReader::new(child.stdout.take().unwrap()));
+    while !lines.next().expect("the run ended before it pretrained").unwrap().starts_with("pretraining the world model") {}
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let rest: Vec<String> = lines.map(|l| l.unwrap()).collect();
+    assert!(child.wait().unwrap().success(), "{rest:?}");
+    let done: usize = rest.iter().find_map(|l| l.strip_prefix("pretrained the world model: ")).and_then(|l| l.split(' ').next()).and_then(|n| n.parse().ok()).expect("no pretraining line");
+    assert!(done < PRETRAIN && rest.iter().any(|l| l.starts_with("stopped by a signal")), "{rest:?}");
+
+    let out = cip(&["train", "--resume", "--logdir", stopped.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let resumed = String::from_utf8_lossy(&out.stdout);
+    assert!(resumed.contains(&format!("pretraining the world model: {} updates", PRETRAIN - done)), "{resumed}");
+    assert_eq!(rows(&whole), rows(&stopped), "a run stopped while pretraining resumes to what the uninterrupted one logged");
+    std::fs::remove_dir_all(base).ok();
+}

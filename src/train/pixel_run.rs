@@ -25,6 +25,7 @@ use crate::train::evaluate::{evaluate, Evaluation, Policy};
 use crate::train::noise::{rng_from_state, rng_state, Noise};
 use crate::train::replay::SequenceReplay;
 use crate::train::run_dir::{Row, RunDir};
+use crate::train::signals;
 use crate::world_model::learner::WorldModelLearner;
 
 /// Seeds of the run's independent random streams, derived from `seed`.
@@ -272,20 +273,30 @@ impl<'a> PixelRun<'a> {
         Ok(a)
     }
 
+    fn update_due(&self) -> bool {
+        self.collector.env_steps >= self.counters.next_update && self.replay.windows(self.cfg.train.length) > 0
+    }
+
+    fn owes_pretraining(&self) -> bool {
+        self.update_due() && self.counters.updates < self.cfg.train.pretrain as u64
+    }
+
     /// `train.pretrain` updates of the world model alone, before the first burst.
     fn pretrain(&mut self) -> Result<String> {
-        let (t, started) = (&self.cfg.train, Instant::now());
-        for _ in 0..t.pretrain {
+        let (t, started, first) = (&self.cfg.train, Instant::now(), self.counters.updates);
+        // Counted in `updates`, and it yields to a stop request: a run stopped part-way
+        // checkpoints and, resumed, pretrains the rest.
+        while self.counters.updates < t.pretrain as u64 && !signals::stop_requested() {
             let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
             self.learner.wm.step(&batch, &mut self.noise)?;
             self.counters.updates += 1;
         }
-        Ok(format!("pretrained the world model: {} updates in {:.0} s", t.pretrain, started.elapsed().as_secs_f64()))
+        Ok(format!("pretrained the world model: {} updates in {:.0} s", self.counters.updates - first, started.elapsed().as_secs_f64()))
     }
 
     /// One burst of updates, with the evaluation when it is due: the metrics row.
-    fn burst(&mut self, mut row: Row) -> Result<Row> {
-        let t = &self.cfg.train;
+    fn burst(&mut self) -> Result<Row> {
+        let (t, mut row) = (&self.cfg.train, Row::new());
         let started = Instant::now();
         for _ in 0..t.updates {
             let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
@@ -320,32 +331,40 @@ impl<'a> PixelRun<'a> {
         let cfg = self.cfg;
         let t = &cfg.train;
         println!("run directory: {}", run.path.display());
-        let mut row = Row::new();
         if let (Some(env), true, 0) = (self.eval_env.as_mut(), cfg.eval.random_baseline, self.collector.env_steps) {
             let random = evaluate(env, &Policy::Random, cfg.eval.episodes, self.seeds.eval_env, false)?;
             let (mean, std) = random.mean_std();
             println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+            let mut row = Row::from([("env_steps".to_string(), 0.0)]);
             log_eval(&mut row, "random", &random);
+            run.log(row)?;
         }
         let bar = progress_bar(t.env_steps as u64);
         bar.set_position(self.collector.env_steps);
-        crate::train::signals::install();
+        signals::install();
         while self.collector.env_steps < t.env_steps as u64 {
-            if crate::train::signals::stop_requested() {
+            if signals::stop_requested() {
                 bar.finish_and_clear();
                 self.checkpoint(run)?;
                 println!("stopped by a signal at {} env steps; checkpoint written (continue with --resume)", self.collector.env_steps);
                 return Ok(());
             }
-            let actions = self.act()?;
-            self.collector.step(&actions, &mut self.replay)?;
-            bar.set_position(self.collector.env_steps);
-            if self.collector.env_steps >= self.counters.next_update && self.replay.windows(t.length) > 0 {
-                self.counters.next_update = self.collector.env_steps + t.update_every as u64;
-                if self.counters.updates == 0 && t.pretrain > 0 {
+            // Only a run stopped while it pretrained owes updates before its next env step.
+            if !self.owes_pretraining() {
+                let actions = self.act()?;
+                self.collector.step(&actions, &mut self.replay)?;
+                bar.set_position(self.collector.env_steps);
+            }
+            if self.update_due() {
+                if self.counters.updates < t.pretrain as u64 {
+                    say(&bar, format!("pretraining the world model: {} updates", t.pretrain as u64 - self.counters.updates));
                     say(&bar, self.pretrain()?);
+                    if signals::stop_requested() {
+                        continue;
+                    }
                 }
-                let done = self.burst(std::mem::take(&mut row))?;
+                self.counters.next_update = self.collector.env_steps + t.update_every as u64;
+                let done = self.burst()?;
                 say(&bar, row_line(&done, t.env_steps));
                 bar.set_message(bar_message(&done));
                 run.log(done)?;
