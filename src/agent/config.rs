@@ -22,6 +22,9 @@ pub struct ActorCriticConfig {
     pub min_std: f64,
     /// Discrete actors: straight-through gradients through the dynamics instead of REINFORCE.
     pub straight_through: bool,
+    /// Discrete actors: the uniform share mixed into the policy's probabilities (DreamerV3
+    /// uses 0.01); 0 samples softmax(logits) as it is.
+    pub unimix: f64,
     /// Updates between two moves of the slow value target, and the fraction moved (1: copy).
     pub target_every: usize,
     pub target_fraction: f64,
@@ -46,6 +49,7 @@ impl Default for ActorCriticConfig {
             entropy: 1e-3,
             min_std: 1e-4,
             straight_through: false,
+            unimix: 0.0,
             target_every: 100,
             target_fraction: 1.0,
             explore: 0.3,
@@ -74,6 +78,9 @@ impl ActorCriticConfig {
         }
         if self.actor_lr <= 0.0 || self.value_lr <= 0.0 {
             return bad(if self.actor_lr <= 0.0 { "actor_lr" } else { "value_lr" }, "must be positive");
+        }
+        if !(0.0..1.0).contains(&self.unimix) {
+            return bad("unimix", "must be in [0, 1)");
         }
         if self.explore < 0.0 {
             return bad("explore", "must be >= 0");

@@ -64,23 +64,37 @@ impl TanhNormal {
     }
 }
 
-/// pi(a | s) = Categorical(softmax(logits(s))), actions as one-hot vectors.
+/// pi(a | s) = (1 - u) softmax(logits(s)) + u / n, actions as one-hot vectors. The uniform
+/// share u (`actor_critic.unimix`, DreamerV3's 1%) keeps every action's probability at u / n
+/// or more, so a policy that has settled on one action still samples the others and
+/// REINFORCE still gets their advantages.
 pub struct OneHotCategorical {
     net: Mlp,
     n: usize,
+    unimix: f64,
     /// Straight-through gradients: the one-hot sample carries the gradient of the
     /// probabilities (one_hot + p - stopgrad(p)).
     pub straight_through: bool,
 }
 
+/// log((1 - u) softmax(logits) + u / n) over the last dimension.
+fn mixed_log_probs(logits: &Tensor, unimix: f64) -> Result<Tensor> {
+    let logp = log_softmax(logits)?;
+    if unimix == 0.0 {
+        return Ok(logp);
+    }
+    let n = logits.dim(D::Minus1)? as f64;
+    ((logp.exp()? * (1.0 - unimix))? + unimix / n)?.log()
+}
+
 impl OneHotCategorical {
-    pub fn new(vb: VarBuilder, input: usize, hidden: &[usize], n: usize, straight_through: bool) -> Result<Self> {
-        Ok(OneHotCategorical { net: Mlp::new(vb, input, hidden, n, Act::Elu)?, n, straight_through })
+    pub fn new(vb: VarBuilder, input: usize, hidden: &[usize], n: usize, unimix: f64, straight_through: bool) -> Result<Self> {
+        Ok(OneHotCategorical { net: Mlp::new(vb, input, hidden, n, Act::Elu)?, n, unimix, straight_through })
     }
 
     /// Sample by inverting the CDF at a seeded uniform draw per row.
     pub fn sample(&self, s: &Tensor, noise: &mut Noise) -> Result<Sample> {
-        let logp = log_softmax(&self.net.forward(s)?)?;
+        let logp = mixed_log_probs(&self.net.forward(s)?, self.unimix)?;
         let probs = logp.exp()?;
         let rows = probs.dim(0)?;
         let p = probs.to_vec2::<f32>()?;
@@ -129,7 +143,7 @@ impl Actor {
     /// A tanh-Normal over a box, or a one-hot categorical over `n` discrete actions.
     pub fn new(vb: VarBuilder, input: usize, cfg: &ActorCriticConfig, action: &ActionSpace) -> Result<Self> {
         Ok(match action {
-            ActionSpace::Discrete(n) => Actor::Discrete(OneHotCategorical::new(vb, input, &cfg.hidden, *n, cfg.straight_through)?),
+            ActionSpace::Discrete(n) => Actor::Discrete(OneHotCategorical::new(vb, input, &cfg.hidden, *n, cfg.unimix, cfg.straight_through)?),
             ActionSpace::Box { low, .. } => Actor::Continuous(TanhNormal::new(vb, input, &cfg.hidden, low.len(), cfg.min_std)?),
         })
     }
@@ -227,7 +241,7 @@ mod tests {
     #[test]
     fn categorical_samples_are_one_hot_follow_the_probabilities_and_reinforce_has_gradients() {
         let params = Params::new(2);
-        let pi = OneHotCategorical::new(params.builder(&Device::Cpu), 4, &[16], 2, false).unwrap();
+        let pi = OneHotCategorical::new(params.builder(&Device::Cpu), 4, &[16], 2, 0.0, false).unwrap();
         let mut noise = Noise::new(3);
         let s = Tensor::zeros((4000, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
         let sample = pi.sample(&s, &mut noise).unwrap();
@@ -249,5 +263,17 @@ mod tests {
         let sample = st.sample(&s.narrow(0, 0, 8).unwrap(), &mut noise).unwrap();
         let g = sample.action.sum(0).unwrap().narrow(0, 0, 1).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(params.vars().iter().any(|(_, v)| g.get(v).is_some()), "straight-through passes gradients");
+    }
+
+    #[test]
+    fn the_uniform_share_bounds_every_probability_below() {
+        let logits = Tensor::new(&[[60f32, -60.0, 0.0], [1.0, 2.0, 3.0]], &Device::Cpu).unwrap();
+        let mixed = mixed_log_probs(&logits, 0.03).unwrap().exp().unwrap().to_vec2::<f32>().unwrap();
+        let plain = log_softmax(&logits).unwrap().exp().unwrap().to_vec2::<f32>().unwrap();
+        for (m, p) in mixed.iter().flatten().zip(plain.iter().flatten()) {
+            assert!((m - (0.97 * p + 0.01)).abs() < 1e-6, "{m} vs {p}");
+        }
+        assert!(mixed[0][1] >= 0.01 - 1e-7 && (mixed[0].iter().sum::<f32>() - 1.0).abs() < 1e-6, "{mixed:?}");
+        assert_eq!(mixed_log_probs(&logits, 0.0).unwrap().to_vec2::<f32>().unwrap(), log_softmax(&logits).unwrap().to_vec2::<f32>().unwrap());
     }
 }
