@@ -356,7 +356,7 @@ impl<'a> PixelRun<'a> {
                 bar.set_position(self.collector.env_steps);
             }
             if self.update_due() {
-                if self.counters.updates < t.pretrain as u64 {
+                if self.owes_pretraining() {
                     say(&bar, format!("pretraining the world model: {} updates", t.pretrain as u64 - self.counters.updates));
                     say(&bar, self.pretrain()?);
                     if signals::stop_requested() {
