@@ -2,9 +2,9 @@
 
 Ridge regression, as the probe does it (standardised features; the penalty picked on the
 last fifth of the training rows; R^2 on the last 30%, held out), but from raw pixels
-instead of a latent block: the grayscale
-rows of the group's band (main cartpole rows 0-35, second cartpole rows 37-59) in the last
-3 frames, to the group's four factors, on random-action episodes of `cartpole_factors`.
+instead of a latent block: the grayscale rows of the group's band (main cartpole rows 0-35,
+second cartpole rows 37-59) in the last 3 frames, to the group's four factors, on
+random-action episodes of `cartpole_factors`.
 It bounds nothing, since a nonlinear read or a longer history can do better, but a latent
 block whose R^2 falls far below this has not kept what a linear read of 3 frames sees.
 
