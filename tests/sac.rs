@@ -12,8 +12,8 @@ use ifactor_cip::train::noise::Noise;
 use ifactor_cip::train::transitions::Transitions;
 
 #[test]
-fn cip_sac_trains_its_inverse_model_and_its_losses_stay_finite() {
-    for estimate in [EmpowermentEstimate::Sampled, EmpowermentEstimate::Entropies] {
+fn cip_sac_trains_its_inverse_and_forward_models_and_its_losses_stay_finite() {
+    for estimate in [EmpowermentEstimate::Sampled, EmpowermentEstimate::Entropies, EmpowermentEstimate::Model] {
         // s' = s + 0.5 [a, a]: the action is recoverable from (s, s').
         let cfg = SacConfig { hidden: vec![64, 64], ..Default::default() };
         let cip = CipConfig { empowerment_estimate: estimate, ..Default::default() };
@@ -38,6 +38,9 @@ fn cip_sac_trains_its_inverse_model_and_its_losses_stay_finite() {
         if estimate == EmpowermentEstimate::Entropies {
             // q sharpens on the transitions, so H(q) falls and E = H(pi) - H(q) rises.
             assert!(last["empowerment"] > first["empowerment"] + 1.0, "empowerment {} -> {}", first["empowerment"], last["empowerment"]);
+        }
+        if estimate == EmpowermentEstimate::Model {
+            assert!(last["forward_loss"] < 0.1 * first["forward_loss"], "forward loss {} -> {}", first["forward_loss"], last["forward_loss"]);
         }
         assert!(last.contains_key("empowerment"));
     }

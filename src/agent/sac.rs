@@ -8,9 +8,11 @@
 //! - actor: maximise min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)),
 //!   a ~ pi(s), (s, s') the replayed transition (Eq. 7-9); or, with
 //!   `cip.empowerment_estimate = "entropies"`, Eq. 8's entropies apart: the actor maximises
-//!   min Q + alpha H_w(pi), and the critic's reward is r - alpha H_w(q(.|s, s'));
+//!   min Q + alpha H_w(pi), and the critic's reward is r - alpha H_w(q(.|s, s')); or, with
+//!   `"model"`, the same actor objective with s' = s + f(s, a) from a learned forward model
+//!   after the sampled a;
 //! - q(a | s, s'), a Gaussian MLP, is fitted by maximum likelihood on the replayed
-//!   transitions.
+//!   transitions (and f, with `"model"`, by least squares), with one Adam.
 //!
 //! Plain `sac` is the same with w = 1, no swaps and no empowerment term: the actor maximises
 //! min Q - alpha log pi. The per-dimension log-probabilities include each dimension's tanh
@@ -25,7 +27,7 @@ use super::policy::TanhNormal;
 use crate::cip::augment::partners;
 use crate::cip::causal::{swap_dims, CausalStructure};
 use crate::cip::config::{CipConfig, EmpowermentEstimate};
-use crate::cip::empowerment::InverseDynamics;
+use crate::cip::empowerment::{ForwardDynamics, InverseDynamics};
 use crate::error::Result;
 use crate::nn::{Act, Mlp};
 use crate::train::noise::Noise;
@@ -76,6 +78,9 @@ pub struct Sac {
     critics: Critics,
     targets: Critics,
     pub inverse: Option<InverseDynamics>,
+    /// The forward model of `cip.empowerment_estimate = "model"`; its weights live in
+    /// `inverse_params`, and `inverse_opt` trains it.
+    forward: Option<ForwardDynamics>,
     pub actor_params: Params,
     pub critic_params: Params,
     pub target_params: Params,
@@ -101,13 +106,17 @@ impl Sac {
             Some(c) if c.empowerment => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden, c.inverse_min_std)?),
             _ => None,
         };
+        let forward = match cip {
+            Some(c) if c.empowerment && c.empowerment_estimate == EmpowermentEstimate::Model => Some(ForwardDynamics::new(inverse_params.builder(device).pp("forward"), state_dim, action_dim, &cfg.hidden)?),
+            _ => None,
+        };
         let adam = AdamConfig { lr: cfg.lr, ..Default::default() };
         let actor_opt = Adam::new(actor_params.vars(), adam.clone())?;
         let critic_opt = Adam::new(critic_params.vars(), adam.clone())?;
         let inverse_opt = if inverse.is_some() { Some(Adam::new(inverse_params.vars(), adam.clone())?) } else { None };
         let log_alpha = Var::from_tensor(&Tensor::new(&[cfg.alpha.ln() as f32], device)?)?;
         let alpha_opt = if cfg.auto_alpha { Some(Adam::new(vec![("log_alpha".into(), log_alpha.clone())], adam)?) } else { None };
-        Ok(Sac { cfg: cfg.clone(), cip: cip.cloned(), actor, critics, targets, inverse, actor_params, critic_params, target_params, inverse_params, log_alpha, actor_opt, critic_opt, inverse_opt, alpha_opt, updates: 0 })
+        Ok(Sac { cfg: cfg.clone(), cip: cip.cloned(), actor, critics, targets, inverse, forward, actor_params, critic_params, target_params, inverse_params, log_alpha, actor_opt, critic_opt, inverse_opt, alpha_opt, updates: 0 })
     }
 
     pub fn alpha(&self) -> Result<f64> {
@@ -169,7 +178,12 @@ impl Sac {
                 h_pi
             }
             Some(q) => {
-                let log_q = q.log_prob_dims(&b.s, &b.s_next, &now.action)?;
+                // s' of the replayed action, or the forward model's after the sampled one.
+                let s_next = match &self.forward {
+                    Some(f) => f.predict(&b.s, &now.action, true)?,
+                    None => b.s_next.clone(),
+                };
+                let log_q = q.log_prob_dims(&b.s, &s_next, &now.action)?;
                 let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
                 m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
                 e
@@ -188,8 +202,18 @@ impl Sac {
             opt.step(&loss.backward()?)?;
         }
         if let (Some(q), Some(opt)) = (&self.inverse, self.inverse_opt.as_mut()) {
-            let loss = q.loss(&batch.s, &batch.s_next, &batch.a)?;
+            // With the forward model, q reads the s' it will be asked about in the actor's
+            // step: the model's, after the replayed action.
+            let (s_next, fit) = match &self.forward {
+                Some(f) => (f.predict(&batch.s, &batch.a, true)?.detach(), Some(f.loss(&batch.s, &batch.a, &batch.s_next)?)),
+                None => (batch.s_next.clone(), None),
+            };
+            let mut loss = q.loss(&batch.s, &s_next, &batch.a)?;
             m.insert("inverse_loss".into(), loss.to_scalar()?);
+            if let Some(fit) = fit {
+                m.insert("forward_loss".into(), fit.to_scalar()?);
+                loss = (loss + fit)?;
+            }
             opt.step(&loss.backward()?)?;
         }
         self.updates += 1;

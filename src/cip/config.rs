@@ -25,6 +25,12 @@ pub enum EmpowermentEstimate {
     /// the actor and the critic target; -H_w(q(.|s, s')), which the actor cannot change,
     /// joins the transition's reward as in Eq. 9 (r + alpha E).
     Entropies,
+    /// Eq. 8's expectation under pi_c(a | s) P(s' | s, a): a ~ pi(.|s), and s' from a
+    /// learned forward model after that a ([`crate::cip::empowerment::ForwardDynamics`]),
+    /// so E = sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)) is the Barber-Agakov bound on
+    /// I(a; s' | s) of the policy itself rather than a pull toward the replayed action. q is
+    /// fitted on the model's s' after the replayed action, the input it is asked about.
+    Model,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

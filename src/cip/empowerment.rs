@@ -6,9 +6,10 @@
 //! reward r_t + alpha E_t (Eq. 9). In state mode each action dimension i is weighted by its
 //! causal weight w_i (Eq. 6-7).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
+use crate::nn::{Act, Mlp};
 use crate::world_model::mi::{Conditional, Target};
 
 /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) (CIP Eq. 8).
@@ -56,5 +57,31 @@ impl InverseDynamics {
     /// The maximum-likelihood loss on (detached) real transitions.
     pub fn loss(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
         self.log_prob(&s.detach(), &s_next.detach(), &a.detach())?.mean(0)?.neg()
+    }
+}
+
+/// A forward model s' = s + f(s, a) on state vectors, fitted by least squares on real
+/// transitions. State mode's `cip.empowerment_estimate = "model"` draws the s' of Eq. 8 from
+/// it, after the policy's own action, where the replay only has the s' of an older one.
+pub struct ForwardDynamics {
+    f: Mlp,
+}
+
+impl ForwardDynamics {
+    pub fn new(vb: VarBuilder, state_dim: usize, action_dim: usize, hidden: &[usize]) -> Result<Self> {
+        Ok(ForwardDynamics { f: Mlp::new(vb, state_dim + action_dim, hidden, state_dim, Act::Relu)? })
+    }
+
+    /// The predicted next state. With `frozen`, gradients reach s and a but not the model's
+    /// weights (the actor's step).
+    pub fn predict(&self, s: &Tensor, a: &Tensor, frozen: bool) -> Result<Tensor> {
+        let x = Tensor::cat(&[s, a], D::Minus1)?;
+        let delta = if frozen { self.f.frozen().forward(&x)? } else { self.f.forward(&x)? };
+        s + delta
+    }
+
+    /// Mean squared error per state dimension on (detached) real transitions.
+    pub fn loss(&self, s: &Tensor, a: &Tensor, s_next: &Tensor) -> Result<Tensor> {
+        (self.predict(&s.detach(), &a.detach(), false)? - s_next.detach())?.sqr()?.mean_all()
     }
 }
