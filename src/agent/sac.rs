@@ -180,7 +180,7 @@ impl Sac {
             Some(q) => {
                 // s' of the replayed action, or the forward model's after the sampled one.
                 let s_next = match &self.forward {
-                    Some(f) => f.predict(&b.s, &now.action, true)?,
+                    Some(f) => f.predict(&b.s, &now.action)?,
                     None => b.s_next.clone(),
                 };
                 let log_q = q.log_prob_dims(&b.s, &s_next, &now.action)?;
@@ -205,7 +205,10 @@ impl Sac {
             // With the forward model, q reads the s' it will be asked about in the actor's
             // step: the model's, after the replayed action.
             let (s_next, fit) = match &self.forward {
-                Some(f) => (f.predict(&batch.s, &batch.a, true)?.detach(), Some(f.loss(&batch.s, &batch.a, &batch.s_next)?)),
+                Some(f) => {
+                    let (prediction, fit) = f.fit(&batch.s, &batch.a, &batch.s_next)?;
+                    (prediction, Some(fit))
+                }
                 None => (batch.s_next.clone(), None),
             };
             let mut loss = q.loss(&batch.s, &s_next, &batch.a)?;

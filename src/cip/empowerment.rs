@@ -72,16 +72,18 @@ impl ForwardDynamics {
         Ok(ForwardDynamics { f: Mlp::new(vb, state_dim + action_dim, hidden, state_dim, Act::Relu)? })
     }
 
-    /// The predicted next state. With `frozen`, gradients reach s and a but not the model's
-    /// weights (the actor's step).
-    pub fn predict(&self, s: &Tensor, a: &Tensor, frozen: bool) -> Result<Tensor> {
-        let x = Tensor::cat(&[s, a], D::Minus1)?;
-        let delta = if frozen { self.f.frozen().forward(&x)? } else { self.f.forward(&x)? };
-        s + delta
+    /// The predicted next state for the actor's step: gradients reach s and a, not the
+    /// model's weights.
+    pub fn predict(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        s + self.f.frozen().forward(&Tensor::cat(&[s, a], D::Minus1)?)?
     }
 
-    /// Mean squared error per state dimension on (detached) real transitions.
-    pub fn loss(&self, s: &Tensor, a: &Tensor, s_next: &Tensor) -> Result<Tensor> {
-        (self.predict(&s.detach(), &a.detach(), false)? - s_next.detach())?.sqr()?.mean_all()
+    /// One forward pass on (detached) real transitions: the prediction, detached, and the
+    /// mean squared error to the real s', which trains the model.
+    pub fn fit(&self, s: &Tensor, a: &Tensor, s_next: &Tensor) -> Result<(Tensor, Tensor)> {
+        let s = s.detach();
+        let prediction = (&s + self.f.forward(&Tensor::cat(&[&s, &a.detach()], D::Minus1)?)?)?;
+        let loss = (&prediction - s_next.detach())?.sqr()?.mean_all()?;
+        Ok((prediction.detach(), loss))
     }
 }
