@@ -116,3 +116,21 @@ fn python_errors_become_rust_errors_with_the_task_and_message() {
     let err = PyEnv::new("dmc/no_such_task", &EnvOptions::new()).err().unwrap();
     assert!(err.to_string().contains("unknown dm_control task no_such"), "{err}");
 }
+
+#[test]
+fn evaluation_reports_meta_world_success_per_episode_and_none_elsewhere() {
+    use ifactor_cip::train::evaluate::{evaluate, Policy};
+    // The sparse task's reward is the success indicator, so an episode succeeded exactly
+    // when its return is positive.
+    let mut env = PyVecEnv::new("metaworld_sparse/reach", 2, &EnvOptions::new()).unwrap();
+    let e = evaluate(&mut env, &Policy::Random, 2, 3, false).unwrap();
+    assert_eq!(e.successes.len(), 2);
+    for (ret, ok) in e.returns.iter().zip(&e.successes) {
+        assert_eq!(*ok, *ret > 0.0, "return {ret} against success {ok}");
+    }
+    assert!(e.summary().contains("success"));
+    let mut env = PyVecEnv::new("dmc_state/cartpole_swingup", 1, &EnvOptions::new()).unwrap();
+    let e = evaluate(&mut env, &Policy::Random, 1, 3, false).unwrap();
+    assert!(e.successes.is_empty() && e.success_rate().is_none());
+    assert!(!e.summary().contains("success"));
+}

@@ -115,6 +115,8 @@ pub struct VecStep {
     /// Where copy i's env raised inside `step` and was rebuilt: the message (task, worker,
     /// seed, traceback). That step counts as truncated.
     pub errors: Vec<Option<String>>,
+    /// `info["success"]` of copy i's step, where the task reports one (Meta-World).
+    pub success: Vec<Option<bool>>,
 }
 
 /// n copies of a task. `step_async` hands the actions to the workers and returns at once,

@@ -320,7 +320,7 @@ impl VecEnv for PyVecEnv {
                 let terminated: Vec<bool> = out.get_item(2)?.call_method0("tolist")?.extract()?;
                 let truncated: Vec<bool> = out.get_item(3)?.call_method0("tolist")?.extract()?;
                 let infos = out.get_item(4)?;
-                let (mut factors, mut final_obs, mut final_factors, mut errors) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+                let (mut factors, mut final_obs, mut final_factors, mut errors, mut success) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
                 for i in 0..self.n {
                     let info = infos.get_item(i)?;
                     factors.push(factors_of(py, &info, "factors")?.unwrap_or_default());
@@ -330,8 +330,12 @@ impl VecEnv for PyVecEnv {
                         Err(_) => None,
                     });
                     errors.push(info.get_item("env_error").ok().map(|e| e.to_string()));
+                    success.push(match info.get_item("success") {
+                        Ok(v) => Some(v.extract::<f64>()? > 0.5),
+                        Err(_) => None,
+                    });
                 }
-                Ok(VecStep { obs, reward, terminated, truncated, factors, final_obs, final_factors, errors })
+                Ok(VecStep { obs, reward, terminated, truncated, factors, final_obs, final_factors, errors, success })
             };
             run().map_err(|e| env_error(&spec.task, py, e))
         })

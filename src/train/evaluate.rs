@@ -17,6 +17,7 @@ use crate::env::{random_action, VecEnv};
 use crate::error::Result;
 use crate::train::noise::Noise;
 use crate::train::plots;
+use crate::train::run_dir::Row;
 use crate::world_model::model::WorldModel;
 use crate::world_model::rssm::State;
 
@@ -38,6 +39,9 @@ pub struct Recording {
 
 pub struct Evaluation {
     pub returns: Vec<f64>,
+    /// Per episode, whether `info["success"]` was set at any of its steps; empty where the
+    /// task reports no success (only Meta-World does).
+    pub successes: Vec<bool>,
     pub recording: Option<Recording>,
 }
 
@@ -46,6 +50,28 @@ impl Evaluation {
         let n = self.returns.len().max(1) as f64;
         let mean = self.returns.iter().sum::<f64>() / n;
         (mean, (self.returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n).sqrt())
+    }
+
+    /// The fraction of episodes that succeeded, where the task reports success.
+    pub fn success_rate(&self) -> Option<f64> {
+        (!self.successes.is_empty()).then(|| self.successes.iter().filter(|&&s| s).count() as f64 / self.successes.len() as f64)
+    }
+
+    /// `<prefix>_return`, `<prefix>_return_std` and, where reported, `<prefix>_success`.
+    pub fn log_into(&self, row: &mut Row, prefix: &str) {
+        let (mean, std) = self.mean_std();
+        row.insert(format!("{prefix}_return"), mean);
+        row.insert(format!("{prefix}_return_std"), std);
+        if let Some(rate) = self.success_rate() {
+            row.insert(format!("{prefix}_success"), rate);
+        }
+    }
+
+    /// "return m ± s over n episodes", plus the success rate where reported.
+    pub fn summary(&self) -> String {
+        let (mean, std) = self.mean_std();
+        let success = self.success_rate().map(|r| format!(", success {r:.2}")).unwrap_or_default();
+        format!("return {mean:.1} ± {std:.1} over {} episodes{success}", self.returns.len())
     }
 }
 
@@ -58,8 +84,9 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
     let (mut obs, _) = env.reset(Some(seed))?;
     let mut quota: Vec<usize> = (0..n).map(|i| episodes / n + usize::from(i < episodes % n)).collect();
     let mut running = vec![0f64; n];
+    let mut succeeded = vec![false; n];
     let mut first = vec![true; n];
-    let mut returns = Vec::with_capacity(episodes);
+    let (mut returns, mut successes) = (Vec::with_capacity(episodes), Vec::new());
     let mut recording = record.then(|| Recording { frames: Vec::new(), states: Vec::new(), done: false });
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut noise = Noise::new(seed);
@@ -95,8 +122,12 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
                 continue;
             }
             running[i] += out.reward[i] as f64;
+            succeeded[i] |= out.success[i] == Some(true);
             if first[i] {
                 returns.push(std::mem::take(&mut running[i]));
+                if out.success[i].is_some() {
+                    successes.push(std::mem::take(&mut succeeded[i]));
+                }
                 quota[i] -= 1;
                 if let (0, Some(rec)) = (i, recording.as_mut()) {
                     rec.done = true;
@@ -105,7 +136,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
         }
         obs = out.obs;
     }
-    Ok(Evaluation { returns, recording })
+    Ok(Evaluation { returns, successes, recording })
 }
 
 impl Recording {
@@ -163,11 +194,28 @@ pub fn eval_run(run: &Path, episodes: usize, video: Option<&Path>, seed: u64) ->
     let ac = learner.ac.as_ref().expect("a pixel agent has an actor");
     let policy = Policy::Agent { wm: &learner.wm.model, ac };
     let e = evaluate(&mut env, &policy, episodes, 10_000_000 + seed, video.is_some())?;
-    let (mean, std) = e.mean_std();
-    println!("{}: {} over {episodes} episodes: return {mean:.1} ± {std:.1}", dir.display(), spec.task);
+    println!("{}: {}: {}", dir.display(), spec.task, e.summary());
     if let (Some(path), Some(rec)) = (video, &e.recording) {
         rec.write_gif(Some(&learner.wm.model), path)?;
         println!("wrote {} ({} frames: the episode, its reconstruction, then each block's)", path.display(), rec.frames.len());
     }
     Ok(e)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn success_rate_and_row_keys_appear_only_where_the_task_reports_success() {
+        let mut e = Evaluation { returns: vec![1.0, 3.0], successes: vec![], recording: None };
+        let mut row = Row::new();
+        e.log_into(&mut row, "eval");
+        assert_eq!((row["eval_return"], row["eval_return_std"]), (2.0, 1.0));
+        assert!(e.success_rate().is_none() && !row.contains_key("eval_success"));
+        e.successes = vec![true, false];
+        e.log_into(&mut row, "eval");
+        assert_eq!((e.success_rate(), row["eval_success"]), (Some(0.5), 0.5));
+        assert_eq!(e.summary(), "return 2.0 ± 1.0 over 2 episodes, success 0.50");
+    }
 }

@@ -21,7 +21,7 @@ use crate::env::{random_action, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::train::checkpoint::{self, weights};
 use crate::train::collect::Collector;
-use crate::train::evaluate::{evaluate, Evaluation, Policy};
+use crate::train::evaluate::{evaluate, Policy};
 use crate::train::noise::{rng_from_state, rng_state, Noise};
 use crate::train::replay::SequenceReplay;
 use crate::train::run_dir::{Row, RunDir};
@@ -122,12 +122,6 @@ fn accumulate(sums: &mut Row, metrics: impl IntoIterator<Item = (String, f32)>, 
     for (k, v) in metrics {
         *sums.entry(k).or_default() += v as f64 / n as f64;
     }
-}
-
-fn log_eval(row: &mut Row, prefix: &str, e: &Evaluation) {
-    let (mean, std) = e.mean_std();
-    row.insert(format!("{prefix}_return"), mean);
-    row.insert(format!("{prefix}_return_std"), std);
 }
 
 /// Where the loop's schedules stand.
@@ -315,7 +309,7 @@ impl<'a> PixelRun<'a> {
         let steps = self.collector.env_steps;
         if let (Some(env), Some(ac), true) = (self.eval_env.as_mut(), self.learner.ac.as_ref(), steps >= self.counters.next_eval) {
             self.counters.next_eval += self.cfg.eval.every as u64;
-            log_eval(&mut row, "eval", &evaluate(env, &Policy::Agent { wm: &self.learner.wm.model, ac }, self.cfg.eval.episodes, self.seeds.eval_env, false)?);
+            evaluate(env, &Policy::Agent { wm: &self.learner.wm.model, ac }, self.cfg.eval.episodes, self.seeds.eval_env, false)?.log_into(&mut row, "eval");
         }
         row.insert("env_steps".into(), steps as f64);
         row.insert("env_faults".into(), self.collector.faults as f64);
@@ -333,10 +327,9 @@ impl<'a> PixelRun<'a> {
         println!("run directory: {}", run.path.display());
         if let (Some(env), true, 0) = (self.eval_env.as_mut(), cfg.eval.random_baseline, self.collector.env_steps) {
             let random = evaluate(env, &Policy::Random, cfg.eval.episodes, self.seeds.eval_env, false)?;
-            let (mean, std) = random.mean_std();
-            println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+            println!("random policy: {}", random.summary());
             let mut row = Row::from([("env_steps".to_string(), 0.0)]);
-            log_eval(&mut row, "random", &random);
+            random.log_into(&mut row, "random");
             run.log(row)?;
         }
         let bar = progress_bar(t.env_steps as u64);
@@ -378,10 +371,9 @@ impl<'a> PixelRun<'a> {
         let steps = self.collector.env_steps;
         if let (Some(env), Some(ac)) = (self.eval_env.as_mut(), self.learner.ac.as_ref()) {
             let e = evaluate(env, &Policy::Agent { wm: &self.learner.wm.model, ac }, cfg.eval.episodes, self.seeds.eval_env, true)?;
-            let (mean, std) = e.mean_std();
-            println!("final evaluation: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
+            println!("final evaluation: {}", e.summary());
             let mut row = Row::from([("env_steps".to_string(), steps as f64), ("wall_s".to_string(), self.start.elapsed().as_secs_f64())]);
-            log_eval(&mut row, "eval", &e);
+            e.log_into(&mut row, "eval");
             run.log(row)?;
             if let Some(rec) = &e.recording {
                 let dir = run.path.join("videos");

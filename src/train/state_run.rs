@@ -77,9 +77,8 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
     println!("run directory: {}", run.path.display());
     if cfg.eval.random_baseline {
         let random = evaluate(&mut eval_env, &Policy::Random, cfg.eval.episodes, seeds.eval_env, false)?;
-        let (mean, std) = random.mean_std();
-        println!("random policy: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
-        row.insert("random_return".into(), mean);
+        println!("random policy: {}", random.summary());
+        random.log_into(&mut row, "random");
     }
     crate::train::signals::install();
     while env_steps < t.env_steps as u64 {
@@ -143,10 +142,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         }
         if env_steps >= next_eval {
             next_eval += cfg.eval.every.max(1) as u64;
-            let e = evaluate(&mut eval_env, &Policy::Sac(&sac), cfg.eval.episodes, seeds.eval_env, false)?;
-            let (mean, std) = e.mean_std();
-            row.insert("eval_return".into(), mean);
-            row.insert("eval_return_std".into(), std);
+            evaluate(&mut eval_env, &Policy::Sac(&sac), cfg.eval.episodes, seeds.eval_env, false)?.log_into(&mut row, "eval");
         }
         if env_steps >= next_log {
             next_log += t.log_every as u64;
@@ -162,7 +158,8 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
             row.insert("updates".into(), sac.updates as f64);
             row.insert("wall_s".into(), start.elapsed().as_secs_f64());
             let get = |k: &str| row.get(k).map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
-            println!("env steps {env_steps:>8}/{} | updates {:>7} | return {} | eval {} | {:.0} steps/s", t.env_steps, sac.updates, get("return"), get("eval_return"), env_steps as f64 / start.elapsed().as_secs_f64());
+            let success = row.get("eval_success").map(|s| format!(" | eval success {s:.2}")).unwrap_or_default();
+            println!("env steps {env_steps:>8}/{} | updates {:>7} | return {} | eval {}{success} | {:.0} steps/s", t.env_steps, sac.updates, get("return"), get("eval_return"), env_steps as f64 / start.elapsed().as_secs_f64());
             run.log(std::mem::take(&mut row))?;
             metric_rows = 0;
         }
@@ -172,9 +169,10 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         }
     }
     let e = evaluate(&mut eval_env, &Policy::Sac(&sac), cfg.eval.episodes, seeds.eval_env, false)?;
-    let (mean, std) = e.mean_std();
-    println!("final evaluation: return {mean:.1} ± {std:.1} over {} episodes", cfg.eval.episodes);
-    run.log(Row::from([("env_steps".to_string(), env_steps as f64), ("eval_return".to_string(), mean), ("eval_return_std".to_string(), std)]))?;
+    println!("final evaluation: {}", e.summary());
+    let mut last = Row::from([("env_steps".to_string(), env_steps as f64)]);
+    e.log_into(&mut last, "eval");
+    run.log(last)?;
     save(run, cfg, &sac, env_steps)?;
     println!("done: {env_steps} env steps, {} updates in {:.0} s", sac.updates, start.elapsed().as_secs_f64());
     Ok(())
