@@ -1,6 +1,6 @@
 //! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
-//! episodes, regress every ground-truth factor group on every block, and write the held-out
-//! R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
+//! episodes, regress every ground-truth factor group on every block ([h, z], and z alone as
+//! `<block>.z`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
 //! frames beside the full reconstruction and each block's.
 
 use std::collections::BTreeMap;
@@ -88,12 +88,14 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
         let obs = Tensor::from_vec(ep.frames.clone(), [1, len].iter().chain(&spec.obs_shape).copied().collect::<Vec<_>>(), &Device::Cpu)?;
         let actions = Tensor::from_vec(ep.prev_actions.clone(), (1, len, spec.action.dim()), &Device::Cpu)?;
         let (x, _, rollout) = model.observe(&obs, &actions, &mut noise)?;
+        // Two feature sets per block: [h, z] (what the block's state holds) and z alone (what
+        // its own stochastic part adds; h of `an` and `nn` reads every block's z, DESIGN 3.2).
         for (j, &b) in model.rssm.active.iter().enumerate() {
-            let rows = features.entry(BLOCKS[b].to_string()).or_default();
             for (state, post) in rollout.states.iter().zip(&rollout.posteriors) {
                 let h = state.h[j].flatten_all()?.to_vec1::<f32>()?;
-                let m = post[j].mean.flatten_all()?.to_vec1::<f32>()?;
-                rows.push(h.iter().chain(&m).map(|&v| v as f64).collect());
+                let m: Vec<f64> = post[j].mean.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect();
+                features.entry(BLOCKS[b].to_string()).or_default().push(h.iter().map(|&v| v as f64).chain(m.iter().copied()).collect());
+                features.entry(format!("{}.z", BLOCKS[b])).or_default().push(m);
             }
         }
         for f in &ep.factors {
