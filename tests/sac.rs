@@ -1,5 +1,6 @@
 //! SAC and CIP-SAC: the inverse model is trained, and a short real run through the bridge
-//! on dmc_state/cartpole_swingup learns (its returns beat the random policy's).
+//! on dmc_state/cartpole_swingup learns (its returns beat the random policy's), and `cip
+//! eval` replays its checkpoint.
 
 use std::process::Command;
 
@@ -67,5 +68,14 @@ fn a_short_sac_run_on_cartpole_swingup_beats_the_random_policy() {
     let train = rows.iter().rev().find_map(|r| r["return"].as_f64()).unwrap();
     assert!(train > 2.0 * random + 20.0, "training return {train} against random {random}");
     assert!(eval > random + 15.0, "eval return {eval} against random {random}");
+    // `cip eval` plays the checkpoint's actor on fresh starts; state tasks have no frames.
+    let eval_cli = |extra: &[&str]| Command::new(env!("CARGO_BIN_EXE_cip")).args(["eval", "--run", dir.to_str().unwrap(), "--episodes", "2"]).args(extra).current_dir(env!("CARGO_MANIFEST_DIR")).output().unwrap();
+    let out = eval_cli(&[]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&out.stderr));
+    let replayed: f64 = stdout.split("return ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|v| v.parse().ok()).unwrap_or_else(|| panic!("no return in {stdout}"));
+    assert!(replayed > random, "cip eval return {replayed} against random {random}");
+    let out = eval_cli(&["--video", dir.join("x.gif").to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("no frames"));
     std::fs::remove_dir_all(dir).ok();
 }

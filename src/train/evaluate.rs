@@ -180,14 +180,24 @@ fn frame_image(frame: &Tensor) -> Result<RgbImage> {
 /// seeds from `seed`), printed as mean ± std; with `video`, a GIF of the first episode.
 pub fn eval_run(run: &Path, episodes: usize, video: Option<&Path>, seed: u64) -> Result<Evaluation> {
     let cfg = crate::train::probe_run::run_config(run)?;
-    if crate::agent::actor_critic::PixelAgent::parse(&cfg.agent).is_none() {
+    let state = crate::config::is_state_agent(&cfg.agent);
+    if !state && crate::agent::actor_critic::PixelAgent::parse(&cfg.agent).is_none() {
         return Err(crate::Error::Msg(format!("{}: agent {:?} has no policy to evaluate (it trains the world model alone); try `cip probe --run`", run.display(), cfg.agent)));
     }
     if episodes == 0 {
         return Err(crate::Error::config("--episodes", "must be at least 1"));
     }
+    if let (true, Some(path)) = (state, video) {
+        return Err(crate::Error::config("--video", format!("{}: {} is a state-vector task and has no frames to write to {}", run.display(), cfg.env.task, path.display())));
+    }
     let mut env = PyVecEnv::new(&cfg.env.task, episodes.min(cfg.env.num_envs.max(1)), &cfg.env_options()?)?;
     let spec = env.spec().clone();
+    if state {
+        let (sac, dir) = crate::train::state_run::load_actor(run, &cfg, &spec)?;
+        let e = evaluate(&mut env, &Policy::Sac(&sac), episodes, 10_000_000 + seed, false)?;
+        println!("{}: {}: {}", dir.display(), spec.task, e.summary());
+        return Ok(e);
+    }
     let learner = crate::train::pixel_run::PixelLearner::new(&cfg, &spec, cfg.seed, &Device::Cpu)?;
     let dir = crate::train::checkpoint::latest(run)?;
     learner.restore_weights(&dir)?;

@@ -5,10 +5,11 @@
 //! printed and logged. Evaluation uses the actor's mode on env copies of their own. The
 //! actor acts in [-1, 1]; boxes with other bounds get the affine map onto them.
 //!
-//! Checkpoints hold the weights and optimiser moments (for `cip eval`-style inspection and
-//! warm starts); exact `--resume` is a pixel-mode feature so far.
+//! Checkpoints hold the weights and optimiser moments; `cip eval` plays the latest one's
+//! actor. Exact `--resume` is a pixel-mode feature so far.
 
 use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
@@ -20,7 +21,7 @@ use crate::agent::sac::Sac;
 use crate::cip::causal::CausalStructure;
 use crate::config::Config;
 use crate::env::python::PyVecEnv;
-use crate::env::{ActionSpace, VecEnv};
+use crate::env::{ActionSpace, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::train::checkpoint::{self, weights};
 use crate::train::evaluate::{evaluate, Policy};
@@ -45,20 +46,39 @@ fn save(run: &RunDir, cfg: &Config, sac: &Sac, env_steps: u64) -> Result<()> {
     Ok(())
 }
 
-pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
-    let seeds = Seeds::new(cfg.seed);
-    let mut env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
-    let spec = env.spec().clone();
+/// The state and action sizes of a task SAC can learn, or an error naming the task.
+fn dims(spec: &EnvSpec) -> Result<(usize, usize)> {
     let ActionSpace::Box { low, .. } = &spec.action else {
         return Err(Error::config("env.task", format!("{} has discrete actions; sac and cip_sac need a box", spec.task)));
     };
     if spec.is_pixels() || spec.obs_shape.len() != 1 {
         return Err(Error::config("env.task", format!("{} has pixel observations; sac and cip_sac take state vectors (dmc_state/, gym/, metaworld/)", spec.task)));
     }
-    let (n, s_dim, a_dim) = (cfg.env.num_envs, spec.obs_shape[0], low.len());
+    Ok((spec.obs_shape[0], low.len()))
+}
+
+/// The agent of `cfg`, freshly initialised.
+fn new_agent(cfg: &Config, spec: &EnvSpec) -> Result<Sac> {
+    let (s_dim, a_dim) = dims(spec)?;
+    Sac::new(&cfg.sac, (cfg.agent == "cip_sac").then_some(&cfg.cip), s_dim, a_dim, Seeds::new(cfg.seed).init, &Device::Cpu)
+}
+
+/// A run's agent with the actor of its latest checkpoint (what `cip eval` plays), and
+/// that checkpoint's directory.
+pub fn load_actor(run: &Path, cfg: &Config, spec: &EnvSpec) -> Result<(Sac, PathBuf)> {
+    let sac = new_agent(cfg, spec)?;
+    let dir = checkpoint::latest(run)?;
+    checkpoint::restore(&sac.actor_params, &checkpoint::read(&dir, "actor")?, &dir)?;
+    Ok((sac, dir))
+}
+
+pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
+    let seeds = Seeds::new(cfg.seed);
+    let mut env = PyVecEnv::new(&cfg.env.task, cfg.env.num_envs, &cfg.env_options()?)?;
+    let spec = env.spec().clone();
+    let ((s_dim, a_dim), mut sac) = (dims(&spec)?, new_agent(cfg, &spec)?);
+    let n = cfg.env.num_envs;
     let device = Device::Cpu;
-    let cip = (cfg.agent == "cip_sac").then_some(&cfg.cip);
-    let mut sac = Sac::new(&cfg.sac, cip, s_dim, a_dim, seeds.init, &device)?;
     let mut eval_env = PyVecEnv::new(&cfg.env.task, cfg.eval.episodes.min(n), &cfg.env_options()?)?;
     let mut replay = TransitionReplay::new(s_dim, a_dim, cfg.train.replay_capacity);
     let mut local: VecDeque<Vec<f32>> = VecDeque::with_capacity(cfg.causal.sample_size);
@@ -114,7 +134,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
         obs = out.obs;
         env_steps += (n * spec.action_repeat) as u64;
 
-        if cip.is_some() && env_steps >= next_causal && local.len() > s_dim + a_dim + 1 {
+        if sac.cip.is_some() && env_steps >= next_causal && local.len() > s_dim + a_dim + 1 {
             next_causal += cfg.causal.interval as u64;
             let found = Instant::now();
             causal = CausalStructure::discover(&columns(&local), s_dim, a_dim, &cfg.causal)?;
