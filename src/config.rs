@@ -391,6 +391,25 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_preset_loads() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+        let mut dirs = vec![root];
+        let mut loaded = 0;
+        while let Some(dir) = dirs.pop() {
+            for entry in std::fs::read_dir(&dir).unwrap() {
+                let path = entry.unwrap().path();
+                if path.is_dir() {
+                    dirs.push(path);
+                } else if path.extension().is_some_and(|e| e == "toml") {
+                    Config::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                    loaded += 1;
+                }
+            }
+        }
+        assert!(loaded > 40, "only {loaded} presets found");
+    }
+
+    #[test]
     fn presets_inherit_from_their_base() {
         let dir = std::env::temp_dir().join(format!("cip-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
