@@ -123,12 +123,14 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
     std::fs::create_dir_all(&plots_dir).map_err(|e| Error::io(&plots_dir, e))?;
     let blocks: Vec<String> = table.keys().cloned().collect();
     let groups: Vec<String> = table.values().next().map(|r| r.keys().cloned().collect()).unwrap_or_default();
-    let values: Vec<Vec<f64>> = blocks.iter().map(|b| groups.iter().map(|g| table[b][g]).collect()).collect();
+    let values: Vec<Vec<f64>> = blocks.iter().map(|b| groups.iter().map(|g| table[b][g].mean).collect()).collect();
     plots::heatmap(&plots_dir.join("probe.png"), &format!("held-out R^2, {}", spec.task), &blocks, &groups, &values)?;
     if let Some(rows) = recon_rows {
         plots::frame_grid(&plots_dir.join("probe_recon.png"), &rows)?;
     }
-    let out = json!({"task": spec.task, "episodes": episodes, "steps": is_train.len(), "r2": table});
+    let means: BTreeMap<&String, BTreeMap<&String, f64>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, r.mean)).collect())).collect();
+    let per_variable: BTreeMap<&String, BTreeMap<&String, &Vec<Option<f64>>>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, &r.per_variable)).collect())).collect();
+    let out = json!({"task": spec.task, "episodes": episodes, "steps": is_train.len(), "r2": means, "r2_per_variable": per_variable});
     std::fs::write(run.join("probe.json"), serde_json::to_string_pretty(&out).map_err(|e| Error::Msg(e.to_string()))?).map_err(|e| Error::io(run, e))?;
     println!("wrote {}, {} and {}", run.join("probe.json").display(), plots_dir.join("probe.png").display(), plots_dir.join("probe_recon.png").display());
     Ok(table)
@@ -144,7 +146,7 @@ fn print_table(table: &R2Table) {
     for (block, row) in table {
         print!("{block:<6}");
         for g in &groups {
-            print!(" {:>12.3}", row[*g]);
+            print!(" {:>12.3}", row[*g].mean);
         }
         println!();
     }

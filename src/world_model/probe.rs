@@ -6,8 +6,16 @@ use std::collections::BTreeMap;
 
 use crate::linalg::cholesky_solve;
 
+/// The held-out R^2 of one (block, group): per variable of the group (None where the
+/// variable does not vary), and their mean over the varying ones.
+#[derive(Debug, Clone, PartialEq)]
+pub struct R2 {
+    pub mean: f64,
+    pub per_variable: Vec<Option<f64>>,
+}
+
 /// R^2 of each (block, group): `table[block][group]`.
-pub type R2Table = BTreeMap<String, BTreeMap<String, f64>>;
+pub type R2Table = BTreeMap<String, BTreeMap<String, R2>>;
 
 /// Ridge regression on standardised inputs and targets, fitted on `train` rows.
 pub struct Ridge {
@@ -56,23 +64,22 @@ impl Ridge {
         (0..self.dy).map(|c| self.y_mean[c] + (0..self.dx).map(|i| (x[i] - self.x_mean[i]) / self.x_std[i] * self.w[i * self.dy + c]).sum::<f64>()).collect()
     }
 
-    /// R^2 on (x, y), averaged over the target dimensions that vary.
-    pub fn r2(&self, x: &[Vec<f64>], y: &[Vec<f64>]) -> f64 {
+    /// R^2 on (x, y) per target dimension, and averaged over the dimensions that vary.
+    pub fn r2(&self, x: &[Vec<f64>], y: &[Vec<f64>]) -> R2 {
         let (mean, std) = column_stats(y);
         let preds: Vec<Vec<f64>> = x.iter().map(|r| self.predict(r)).collect();
-        let scores: Vec<f64> = (0..self.dy)
-            .filter(|&c| std[c] > 1e-6)
+        let per_variable: Vec<Option<f64>> = (0..self.dy)
             .map(|c| {
-                let res: f64 = preds.iter().zip(y).map(|(p, t)| (t[c] - p[c]).powi(2)).sum();
-                let tot: f64 = y.iter().map(|t| (t[c] - mean[c]).powi(2)).sum();
-                1.0 - res / tot
+                (std[c] > 1e-6).then(|| {
+                    let res: f64 = preds.iter().zip(y).map(|(p, t)| (t[c] - p[c]).powi(2)).sum();
+                    let tot: f64 = y.iter().map(|t| (t[c] - mean[c]).powi(2)).sum();
+                    1.0 - res / tot
+                })
             })
             .collect();
-        if scores.is_empty() {
-            0.0
-        } else {
-            scores.iter().sum::<f64>() / scores.len() as f64
-        }
+        let varying: Vec<f64> = per_variable.iter().flatten().copied().collect();
+        let mean = if varying.is_empty() { 0.0 } else { varying.iter().sum::<f64>() / varying.len() as f64 };
+        R2 { mean, per_variable }
     }
 }
 
@@ -84,7 +91,7 @@ fn fit_selected(x: &[Vec<f64>], y: &[Vec<f64>]) -> Ridge {
     let cut = x.len() * 4 / 5;
     let best = LAMBDAS
         .iter()
-        .map(|&l| (Ridge::fit(&x[..cut], &y[..cut], l).r2(&x[cut..], &y[cut..]), l))
+        .map(|&l| (Ridge::fit(&x[..cut], &y[..cut], l).r2(&x[cut..], &y[cut..]).mean, l))
         .fold((f64::NEG_INFINITY, LAMBDAS[0]), |a, b| if b.0 > a.0 { b } else { a })
         .1;
     Ridge::fit(x, y, best)
@@ -128,7 +135,8 @@ mod tests {
         let noise: Vec<Vec<f64>> = (0..400).map(|_| vec![rng.random_range(-1.0..1.0)]).collect();
         let train: Vec<bool> = (0..400).map(|i| i < 300).collect();
         let t = r2_table(&[("block".to_string(), x)].into(), &[("linear".to_string(), linear), ("noise".to_string(), noise)].into(), &train);
-        assert!(t["block"]["linear"] > 0.999, "{t:?}");
-        assert!(t["block"]["noise"].abs() < 0.1, "{t:?}");
+        assert!(t["block"]["linear"].mean > 0.999, "{t:?}");
+        assert!(t["block"]["linear"].per_variable.iter().all(|r| r.unwrap() > 0.999), "{t:?}");
+        assert!(t["block"]["noise"].mean.abs() < 0.1, "{t:?}");
     }
 }
