@@ -153,7 +153,8 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     let gif = whole.join("eval.gif");
     let out = cip(&["eval", "--run", whole.to_str().unwrap(), "--episodes", "2", "--video", gif.to_str().unwrap()]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("over 2 episodes: return"));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("cartpole_factors: return ") && stdout.contains(" over 2 episodes"), "{stdout}");
     let bytes = std::fs::read(&gif).unwrap();
     assert!(bytes.starts_with(b"GIF89a") && whole.join("videos").read_dir().unwrap().count() == 1);
     std::fs::remove_dir_all(base).ok();
