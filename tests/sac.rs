@@ -8,7 +8,7 @@ use candle_core::{DType, Device, Tensor};
 use ifactor_cip::agent::config::SacConfig;
 use ifactor_cip::agent::sac::Sac;
 use ifactor_cip::cip::causal::CausalStructure;
-use ifactor_cip::cip::config::{CipConfig, EmpowermentEstimate};
+use ifactor_cip::cip::config::{CipConfig, EmpowermentEstimate, InverseObjective};
 use ifactor_cip::train::noise::Noise;
 use ifactor_cip::train::transitions::Transitions;
 
@@ -78,4 +78,35 @@ fn a_short_sac_run_on_cartpole_swingup_beats_the_random_policy() {
     let out = eval_cli(&["--video", dir.join("x.gif").to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("no frames"));
     std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn algorithm_1s_phi_c_learns_the_action_its_own_q_network_values_most() {
+    // One-step task (c = 0) with r = -(a_0 - 0.5)^2 - a_1^2: Q_phi_c(s, a) = r, so phi_c,
+    // trained by max Q_phi_c, should put its mode near (0.5, 0), whatever (s, s') it reads.
+    let cfg = SacConfig { hidden: vec![64, 64], alpha: 0.01, ..Default::default() };
+    let cip = CipConfig { inverse_objective: InverseObjective::Q, augment: false, ..Default::default() };
+    let mut sac = Sac::new(&cfg, Some(&cip), 3, 2, 0, &Device::Cpu).unwrap();
+    let mut noise = Noise::new(3);
+    let causal = CausalStructure::neutral(3, 2);
+    let target = Tensor::new(&[0.5f32, 0.0], &Device::Cpu).unwrap();
+    let batch = |noise: &mut Noise| {
+        let s = noise.normal(&(128, 3).into(), &Device::Cpu).unwrap();
+        let a = noise.uniform(&(128, 2).into(), &Device::Cpu).unwrap().affine(2.0, -1.0).unwrap();
+        let r = a.broadcast_sub(&target).unwrap().sqr().unwrap().sum(1).unwrap().neg().unwrap();
+        let s_next = (&s * 0.9).unwrap();
+        Transitions { s, a, r, s_next, cont: Tensor::zeros(128, DType::F32, &Device::Cpu).unwrap() }
+    };
+    let first = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+    let mut last = first.clone();
+    for _ in 0..600 {
+        last = sac.update(&batch(&mut noise), &causal, &mut noise).unwrap();
+        assert!(last.values().all(|v| v.is_finite()), "{last:?}");
+    }
+    assert!(last["inverse_q_loss"] < 0.1 * first["inverse_q_loss"], "Q_phi_c loss {} -> {}", first["inverse_q_loss"], last["inverse_q_loss"]);
+    let probe = batch(&mut noise);
+    let g = sac.greedy.as_ref().expect("inverse_objective = q builds phi_c");
+    let mode = g.q.mode(&Tensor::cat(&[&probe.s, &probe.s_next], 1).unwrap()).unwrap().mean(0).unwrap().to_vec1::<f32>().unwrap();
+    assert!((mode[0] - 0.5).abs() < 0.15 && mode[1].abs() < 0.15, "phi_c's mode {mode:?}, best action [0.5, 0]");
+    assert!(last.contains_key("empowerment") && !last.contains_key("inverse_loss"));
 }

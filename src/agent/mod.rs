@@ -2,6 +2,8 @@
 
 pub mod actor_critic;
 pub mod config;
+pub mod critics;
+pub mod greedy_inverse;
 pub mod online;
 pub mod policy;
 pub mod returns;

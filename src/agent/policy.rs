@@ -62,6 +62,17 @@ impl TanhNormal {
     pub fn mode(&self, s: &Tensor) -> Result<Tensor> {
         self.stats(s)?.0.tanh()
     }
+
+    /// log pi(a_i | s) per dimension (B, A) of given actions in (-1, 1), with the tanh
+    /// correction; gradients reach both the policy and `a`. Actions are clipped to
+    /// 1 - 1e-6 in magnitude before atanh.
+    pub fn log_prob_dims(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
+        let (mean, std) = self.stats(s)?;
+        let a = a.clamp(-1.0 + 1e-6, 1.0 - 1e-6)?;
+        let u = (((&a + 1.0)?.log()? - (a.neg()? + 1.0)?.log()?)? * 0.5)?;
+        let jacobian = log_tanh_jacobian(&u)?;
+        crate::world_model::mi::gaussian_log_prob_dims(&u, &mean, &std)? - jacobian
+    }
 }
 
 /// pi(a | s) = (1 - u) softmax(logits(s)) + u / n, actions as one-hot vectors. The uniform
@@ -206,6 +217,25 @@ mod tests {
     use super::*;
     use crate::train::params::Params;
     use candle_core::Device;
+
+    #[test]
+    fn tanh_normal_scores_given_actions_as_it_scores_its_own_samples() {
+        let params = Params::new(0);
+        let pi = TanhNormal::new(params.builder(&Device::Cpu), 5, &[16], 3, 0.1).unwrap();
+        let mut noise = Noise::new(2);
+        let s = noise.normal(&(64, 5).into(), &Device::Cpu).unwrap();
+        let sample = pi.sample(&s, &mut noise).unwrap();
+        let drawn = sample.log_prob_dims.unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let scored = pi.log_prob_dims(&s, &sample.action).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let actions = sample.action.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // Near |a| = 1, f32 atanh loses the digits tanh rounded away; compare elsewhere.
+        let inside: Vec<usize> = (0..actions.len()).filter(|&i| actions[i].abs() < 0.99).collect();
+        assert!(inside.len() > actions.len() / 2);
+        for i in inside {
+            let (a, b) = (drawn[i], scored[i]);
+            assert!((a - b).abs() < 1e-3 * (1.0 + a.abs()), "{a} vs {b} at action {}", actions[i]);
+        }
+    }
 
     #[test]
     fn tanh_normal_actions_are_valid_and_its_losses_have_finite_gradients() {

@@ -12,7 +12,9 @@
 //!   `"model"`, the same actor objective with s' = s + f(s, a) from a learned forward model
 //!   after the sampled a;
 //! - q(a | s, s'), a Gaussian MLP, is fitted by maximum likelihood on the replayed
-//!   transitions (and f, with `"model"`, by least squares), with one Adam.
+//!   transitions (and f, with `"model"`, by least squares), with one Adam; or, with
+//!   `cip.inverse_objective = "q"`, q is Algorithm 1's phi_c, a tanh-Normal trained by
+//!   max Q_phi_c ([`super::greedy_inverse`]).
 //!
 //! Plain `sac` is the same with w = 1, no swaps and no empowerment term: the actor maximises
 //! min Q - alpha log pi. The per-dimension log-probabilities include each dimension's tanh
@@ -20,16 +22,17 @@
 
 use std::collections::BTreeMap;
 
-use candle_core::{Device, Module, Tensor, Var, D};
+use candle_core::{Device, Tensor, Var, D};
 
 use super::config::SacConfig;
+use super::critics::TwinQ;
+use super::greedy_inverse::GreedyInverse;
 use super::policy::TanhNormal;
 use crate::cip::augment::partners;
 use crate::cip::causal::{swap_dims, CausalStructure};
-use crate::cip::config::{CipConfig, EmpowermentEstimate};
+use crate::cip::config::{CipConfig, EmpowermentEstimate, InverseObjective};
 use crate::cip::empowerment::{ForwardDynamics, InverseDynamics};
 use crate::error::Result;
-use crate::nn::{Act, Mlp};
 use crate::train::noise::Noise;
 use crate::train::optim::{Adam, AdamConfig};
 use crate::train::params::Params;
@@ -42,48 +45,20 @@ pub fn weighted_entropy(log_pi_dims: &Tensor, weights: &Tensor) -> Result<Tensor
     Ok(log_pi_dims.broadcast_mul(weights)?.sum(D::Minus1)?.neg()?)
 }
 
-/// Twin Q networks Q(s, a).
-struct Critics {
-    q: [Mlp; 2],
-}
-
-impl Critics {
-    fn new(params: &Params, device: &Device, input: usize, hidden: &[usize]) -> Result<Self> {
-        let vb = params.builder(device);
-        Ok(Critics { q: [Mlp::new(vb.pp("q1"), input, hidden, 1, Act::Relu)?, Mlp::new(vb.pp("q2"), input, hidden, 1, Act::Relu)?] })
-    }
-
-    /// Q1 and Q2 of (s, a), each (B,).
-    fn both(&self, s: &Tensor, a: &Tensor) -> Result<[Tensor; 2]> {
-        let x = Tensor::cat(&[s, a], D::Minus1)?;
-        Ok([self.q[0].forward(&x)?.squeeze(1)?, self.q[1].forward(&x)?.squeeze(1)?])
-    }
-
-    fn min(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
-        let [a1, a2] = self.both(s, a)?;
-        Ok(a1.minimum(&a2)?)
-    }
-
-    /// The critics with detached weights, for the actor's step.
-    fn frozen(&self) -> Critics {
-        Critics { q: [self.q[0].frozen(), self.q[1].frozen()] }
-    }
-}
-
 pub struct Sac {
     pub cfg: SacConfig,
     /// The CIP settings for `cip_sac`; None for plain SAC.
     pub cip: Option<CipConfig>,
     pub actor: TanhNormal,
-    critics: Critics,
-    targets: Critics,
+    pub critics: TwinQ,
+    /// q(a | s, s') fitted by maximum likelihood (`cip.inverse_objective = "likelihood"`).
     pub inverse: Option<InverseDynamics>,
+    /// Algorithm 1's phi_c with its own critics (`cip.inverse_objective = "q"`).
+    pub greedy: Option<GreedyInverse>,
     /// The forward model of `cip.empowerment_estimate = "model"`; its weights live in
     /// `inverse_params`, and `inverse_opt` trains it.
     forward: Option<ForwardDynamics>,
     pub actor_params: Params,
-    pub critic_params: Params,
-    pub target_params: Params,
     pub inverse_params: Params,
     log_alpha: Var,
     pub actor_opt: Adam,
@@ -97,13 +72,12 @@ impl Sac {
     pub fn new(cfg: &SacConfig, cip: Option<&CipConfig>, state_dim: usize, action_dim: usize, seed: u64, device: &Device) -> Result<Self> {
         let actor_params = Params::new(seed ^ 0x5ac0);
         let actor = TanhNormal::new(actor_params.builder(device).pp("actor"), state_dim, &cfg.hidden, action_dim, 1e-4)?;
-        let critic_params = Params::new(seed ^ 0x5ac1);
-        let critics = Critics::new(&critic_params, device, state_dim + action_dim, &cfg.hidden)?;
-        let target_params = Params::new(seed ^ 0x5ac1);
-        let targets = Critics::new(&target_params, device, state_dim + action_dim, &cfg.hidden)?;
+        let critics = TwinQ::new(seed ^ 0x5ac1, device, state_dim + action_dim, &cfg.hidden)?;
         let inverse_params = Params::new(seed ^ 0x5ac2);
+        let greedy_phi = cip.is_some_and(|c| c.empowerment && c.inverse_objective == InverseObjective::Q);
+        let greedy = if greedy_phi { Some(GreedyInverse::new(seed ^ 0x5ac3, device, state_dim, action_dim, &cfg.hidden, 1e-4)?) } else { None };
         let inverse = match cip {
-            Some(c) if c.empowerment => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden, c.inverse_min_std)?),
+            Some(c) if c.empowerment && !greedy_phi => Some(InverseDynamics::new(inverse_params.builder(device).pp("inverse"), state_dim, Target::Gaussian(action_dim), &cfg.hidden, c.inverse_min_std)?),
             _ => None,
         };
         let forward = match cip {
@@ -112,11 +86,15 @@ impl Sac {
         };
         let adam = AdamConfig { lr: cfg.lr, ..Default::default() };
         let actor_opt = Adam::new(actor_params.vars(), adam.clone())?;
-        let critic_opt = Adam::new(critic_params.vars(), adam.clone())?;
-        let inverse_opt = if inverse.is_some() { Some(Adam::new(inverse_params.vars(), adam.clone())?) } else { None };
+        let critic_opt = Adam::new(critics.params.vars(), adam.clone())?;
+        let inverse_opt = match (&inverse, &greedy) {
+            (Some(_), _) => Some(Adam::new(inverse_params.vars(), adam.clone())?),
+            (None, Some(g)) => Some(Adam::new(g.vars(), adam.clone())?),
+            (None, None) => None,
+        };
         let log_alpha = Var::from_tensor(&Tensor::new(&[cfg.alpha.ln() as f32], device)?)?;
         let alpha_opt = if cfg.auto_alpha { Some(Adam::new(vec![("log_alpha".into(), log_alpha.clone())], adam)?) } else { None };
-        Ok(Sac { cfg: cfg.clone(), cip: cip.cloned(), actor, critics, targets, inverse, forward, actor_params, critic_params, target_params, inverse_params, log_alpha, actor_opt, critic_opt, inverse_opt, alpha_opt, updates: 0 })
+        Ok(Sac { cfg: cfg.clone(), cip: cip.cloned(), actor, critics, inverse, greedy, forward, actor_params, inverse_params, log_alpha, actor_opt, critic_opt, inverse_opt, alpha_opt, updates: 0 })
     }
 
     pub fn alpha(&self) -> Result<f64> {
@@ -161,36 +139,39 @@ impl Sac {
         };
         // Critic target: r + gamma c (min Q'(s', a') - alpha sum_i w_i log pi(a'_i | s')).
         let next = self.actor.sample(&b.s_next, noise)?;
-        let soft = (self.targets.min(&b.s_next, &next.action)? + (weighted_entropy(next.log_prob_dims.as_ref().expect("tanh-Normal"), &w)? * alpha)?)?;
+        let soft = (self.critics.target.min(&b.s_next, &next.action)? + (weighted_entropy(next.log_prob_dims.as_ref().expect("tanh-Normal"), &w)? * alpha)?)?;
         let target = (r + ((&b.cont * self.cfg.gamma)? * soft)?)?.detach();
-        let [q1, q2] = self.critics.both(&b.s, &b.a)?;
-        let critic_loss = (((&q1 - &target)?.sqr()?.mean_all()? + (&q2 - &target)?.sqr()?.mean_all()?)? * 0.5)?;
+        let (critic_loss, q1) = self.critics.loss(&b.s, &b.a, &target)?;
         self.critic_opt.step(&critic_loss.backward()?)?;
 
         // Actor: min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)).
         let now = self.actor.sample(&b.s, noise)?;
         let log_pi = now.log_prob_dims.as_ref().expect("tanh-Normal");
-        let bonus = match &self.inverse {
-            Some(_) if entropies => {
+        let bonus = match (&self.inverse, &self.greedy) {
+            (Some(_), _) if entropies => {
                 let h_pi = weighted_entropy(log_pi, &w)?;
                 let e = (&h_pi - q_entropy.as_ref().expect("computed above"))?;
                 m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
                 h_pi
             }
-            Some(q) => {
+            (Some(_), _) | (_, Some(_)) => {
                 // s' of the replayed action, or the forward model's after the sampled one.
                 let s_next = match &self.forward {
                     Some(f) => f.predict(&b.s, &now.action)?,
                     None => b.s_next.clone(),
                 };
-                let log_q = q.log_prob_dims(&b.s, &s_next, &now.action)?;
+                let log_q = match (&self.inverse, &self.greedy) {
+                    (Some(q), _) => q.log_prob_dims(&b.s, &s_next, &now.action)?,
+                    (None, Some(g)) => g.log_prob_dims(&b.s, &s_next, &now.action)?,
+                    (None, None) => unreachable!("matched above"),
+                };
                 let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
                 m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
                 e
             }
-            None => weighted_entropy(log_pi, &w)?,
+            (None, None) => weighted_entropy(log_pi, &w)?,
         };
-        let actor_loss = (self.critics.frozen().min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
+        let actor_loss = (self.critics.online.frozen().min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
         self.actor_opt.step(&actor_loss.backward()?)?;
         let entropy = weighted_entropy(log_pi, &w.ones_like()?)?.mean_all()?;
 
@@ -219,11 +200,19 @@ impl Sac {
             }
             opt.step(&loss.backward()?)?;
         }
+        if let (Some(g), Some(opt)) = (&self.greedy, self.inverse_opt.as_mut()) {
+            // Algorithm 1 Step 3: Q_phi_c's Bellman step and phi_c's max Q_phi_c, on real rows.
+            let next = self.actor.sample(&batch.s_next, noise)?.action;
+            let (loss, q_loss, phi_loss) = g.loss(batch, &next, &w, alpha, self.cfg.gamma, noise)?;
+            m.insert("inverse_q_loss".into(), q_loss.to_scalar()?);
+            m.insert("inverse_actor_loss".into(), phi_loss.to_scalar()?);
+            opt.step(&loss.backward()?)?;
+        }
         self.updates += 1;
         if self.updates % self.cfg.target_every as u64 == 0 {
-            let tau = self.cfg.tau;
-            for ((_, online), (_, target)) in self.critic_params.vars().iter().zip(self.target_params.vars()) {
-                target.set(&((target.as_tensor() * (1.0 - tau))? + (online.as_tensor() * tau)?)?)?;
+            self.critics.move_target(self.cfg.tau)?;
+            if let Some(g) = &self.greedy {
+                g.critics.move_target(self.cfg.tau)?;
             }
         }
         m.insert("critic_loss".into(), critic_loss.to_scalar()?);

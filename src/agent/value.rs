@@ -36,12 +36,7 @@ impl Value {
 
     /// target <- (1 - fraction) target + fraction online.
     pub fn move_target(&self, fraction: f64) -> Result<()> {
-        for ((name, online), (tname, target)) in self.params.vars().iter().zip(self.target_params.vars()) {
-            debug_assert_eq!(name, &tname);
-            let moved = ((target.as_tensor() * (1.0 - fraction))? + (online.as_tensor() * fraction)?)?;
-            target.set(&moved)?;
-        }
-        Ok(())
+        self.target_params.move_toward(&self.params, fraction)
     }
 }
 

@@ -33,6 +33,18 @@ pub enum EmpowermentEstimate {
     Model,
 }
 
+/// How state mode trains the inverse dynamics model q(a | s, s') that Eq. 8 reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InverseObjective {
+    /// DESIGN 5.2 and Sec. 4.2's text: maximum likelihood on the replayed transitions.
+    Likelihood,
+    /// Algorithm 1 Step 3: phi_c has a Q network of its own, updated by the plain Bellman
+    /// operator, and phi_c is updated by max Q_phi_c(s, a)
+    /// ([`crate::agent::greedy_inverse::GreedyInverse`]).
+    Q,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CipConfig {
@@ -47,6 +59,8 @@ pub struct CipConfig {
     /// State mode: how E is estimated (pixel mode imagines s' from the sampled action, and
     /// uses log q - log pi).
     pub empowerment_estimate: EmpowermentEstimate,
+    /// State mode: how q(a | s, s') is trained.
+    pub inverse_objective: InverseObjective,
     /// The actor and value read s^r only ("w/i Cs" in the CIP appendix).
     pub mask_instead: bool,
     /// State mode: weigh entropy and empowerment by the causal action weights (Eq. 6-8);
@@ -69,6 +83,7 @@ impl Default for CipConfig {
             empowerment: true,
             alpha: 0.2,
             empowerment_estimate: EmpowermentEstimate::Sampled,
+            inverse_objective: InverseObjective::Likelihood,
             mask_instead: false,
             causal_weights: true,
             inverse_input: InverseInput::Ar,
@@ -89,6 +104,9 @@ impl CipConfig {
         }
         if self.inverse_lr <= 0.0 {
             return Err(("cip.inverse_lr".into(), "must be positive".into()));
+        }
+        if self.inverse_objective == InverseObjective::Q && self.empowerment_estimate != EmpowermentEstimate::Sampled {
+            return Err(("cip.inverse_objective".into(), "\"q\" (Algorithm 1's phi_c) works with cip.empowerment_estimate = \"sampled\" only".into()));
         }
         if self.inverse_min_std <= 0.0 {
             return Err(("cip.inverse_min_std".into(), format!("must be positive, got {}", self.inverse_min_std)));

@@ -39,6 +39,16 @@ impl Params {
         vars
     }
 
+    /// self <- (1 - fraction) self + fraction online, variable by variable: the slow
+    /// targets' Polyak step (a hard copy at fraction 1). Both sets must have the same names.
+    pub fn move_toward(&self, online: &Params, fraction: f64) -> Result<()> {
+        for ((name, online), (tname, target)) in online.vars().iter().zip(self.vars()) {
+            debug_assert_eq!(name, &tname);
+            target.set(&((target.as_tensor() * (1.0 - fraction))? + (online.as_tensor() * fraction)?)?)?;
+        }
+        Ok(())
+    }
+
     fn draw(&self, shape: &Shape, init: Init, device: &Device) -> Result<Tensor> {
         let n = shape.elem_count();
         let mut rng = self.rng.lock().unwrap();

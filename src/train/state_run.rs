@@ -37,9 +37,15 @@ fn columns(buffer: &VecDeque<Vec<f32>>) -> Vec<Vec<f64>> {
 }
 
 fn save(run: &RunDir, cfg: &Config, sac: &Sac, env_steps: u64) -> Result<()> {
-    let mut files = vec![("actor", weights(&sac.actor_params)), ("critics", weights(&sac.critic_params)), ("critic_targets", weights(&sac.target_params)), ("actor_adam", sac.actor_opt.state()?), ("critics_adam", sac.critic_opt.state()?)];
+    let mut files = vec![("actor", weights(&sac.actor_params)), ("critics", weights(&sac.critics.params)), ("critic_targets", weights(&sac.critics.target_params)), ("actor_adam", sac.actor_opt.state()?), ("critics_adam", sac.critic_opt.state()?)];
     if let Some(opt) = &sac.inverse_opt {
-        files.extend([("inverse", weights(&sac.inverse_params)), ("inverse_adam", opt.state()?)]);
+        files.push(("inverse_adam", opt.state()?));
+    }
+    if sac.inverse.is_some() {
+        files.push(("inverse", weights(&sac.inverse_params)));
+    }
+    if let Some(g) = &sac.greedy {
+        files.extend([("inverse", weights(&g.q_params)), ("inverse_critics", weights(&g.critics.params)), ("inverse_critic_targets", weights(&g.critics.target_params))]);
     }
     let state = json!({"env_steps": env_steps, "updates": sac.updates, "name": cfg.name, "agent": cfg.agent});
     checkpoint::save(&run.path, env_steps, &files, &state, cfg.train.keep_checkpoints)?;

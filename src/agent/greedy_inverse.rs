@@ -1,0 +1,62 @@
+//! Algorithm 1's inverse dynamics model phi_c (CIP Appendix, Step 3), trained as its text
+//! says: "update Q_phi_c by min (T Q_phi_c - Q_phi_c)^2; update phi_c by max Q_phi_c(s, a)".
+//! Chosen with `cip.inverse_objective = "q"`; the default fits q by maximum likelihood
+//! ([`crate::cip::empowerment::InverseDynamics`], DESIGN 5.2).
+//!
+//! - phi_c = q(a | s, s') is a tanh-Normal over [s, s'], so its samples are valid actions
+//!   and it gives an exact log-density to the policy's actions in Eq. 8.
+//! - Q_phi_c, twin critics of its own, follows the plain Bellman operator T (no entropy or
+//!   empowerment term): y = r + gamma c min Q'_phi_c(s', a'), a' ~ pi(.|s'). phi_c at s'
+//!   would need s'', which a transition does not hold, so the next action is the policy's.
+//! - phi_c maximises min Q_phi_c(s, a~) - alpha sum_i w_i log q(a~_i | s, s'), a~ ~ q: "max
+//!   Q_phi_c" in the maximum-entropy form the rest of the method uses (a deterministic
+//!   phi_c would give log q no finite value). Both read real transitions (Step 3 samples
+//!   from the replay D).
+
+use candle_core::{Device, Tensor, D};
+
+use super::critics::TwinQ;
+use super::policy::TanhNormal;
+use crate::error::Result;
+use crate::train::noise::Noise;
+use crate::train::params::Params;
+use crate::train::transitions::Transitions;
+
+pub struct GreedyInverse {
+    pub q: TanhNormal,
+    pub q_params: Params,
+    pub critics: TwinQ,
+}
+
+impl GreedyInverse {
+    pub fn new(seed: u64, device: &Device, state_dim: usize, action_dim: usize, hidden: &[usize], min_std: f64) -> Result<Self> {
+        let q_params = Params::new(seed);
+        let q = TanhNormal::new(q_params.builder(device).pp("inverse"), 2 * state_dim, hidden, action_dim, min_std)?;
+        let critics = TwinQ::new(seed ^ 0x9c, device, state_dim + action_dim, hidden)?;
+        Ok(GreedyInverse { q, q_params, critics })
+    }
+
+    /// Every trained variable, for one Adam.
+    pub fn vars(&self) -> Vec<(String, candle_core::Var)> {
+        let mut vars = self.q_params.vars();
+        vars.extend(self.critics.params.vars().into_iter().map(|(k, v)| (format!("q_phi.{k}"), v)));
+        vars
+    }
+
+    /// log q(a_i | s, s') per action dimension (B, A).
+    pub fn log_prob_dims(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Tensor> {
+        Ok(self.q.log_prob_dims(&Tensor::cat(&[s, s_next], D::Minus1)?, a)?)
+    }
+
+    /// The loss of Q_phi_c's Bellman step plus phi_c's, on a real batch, with the policy's
+    /// next actions `next_action` (detached), the weights w (A,) and the temperature alpha.
+    /// Returns (total, Q_phi_c's loss, phi_c's loss).
+    pub fn loss(&self, batch: &Transitions, next_action: &Tensor, w: &Tensor, alpha: f64, gamma: f64, noise: &mut Noise) -> Result<(Tensor, Tensor, Tensor)> {
+        let y = (&batch.r + ((&batch.cont * gamma)? * self.critics.target.min(&batch.s_next, &next_action.detach())?)?)?.detach();
+        let (critic_loss, _) = self.critics.loss(&batch.s, &batch.a, &y)?;
+        let sample = self.q.sample(&Tensor::cat(&[&batch.s, &batch.s_next], D::Minus1)?.detach(), noise)?;
+        let entropy = super::sac::weighted_entropy(sample.log_prob_dims.as_ref().expect("tanh-Normal"), w)?;
+        let actor_loss = (self.critics.online.frozen().min(&batch.s, &sample.action)? + (entropy * alpha)?)?.mean_all()?.neg()?;
+        Ok(((&critic_loss + &actor_loss)?, critic_loss, actor_loss))
+    }
+}
