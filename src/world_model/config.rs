@@ -77,6 +77,11 @@ pub struct WorldModelConfig {
     pub lambda_a: f64,
     /// Weight of the reward mutual-information terms.
     pub lambda_r: f64,
+    /// Weight of CLUB(z_nn; z_ar, z_nr), an unconditional term that DESIGN 3.4 does not
+    /// have (0 turns it off): the uncontrollable, reward-irrelevant block shares nothing with
+    /// the reward-relevant ones. The conditional terms cannot see a redundant copy of s^r in
+    /// nn (given s_t-1 and s^r_t it tells nothing more about a or r); this term prices it.
+    pub lambda_nn_sr: f64,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
@@ -109,6 +114,7 @@ impl Default for WorldModelConfig {
             estimator_min_std: 0.1,
             lambda_a: 0.1,
             lambda_r: 0.1,
+            lambda_nn_sr: 0.0,
             min_std: 0.1,
             continuation: false,
             cont_scale: 1.0,
@@ -151,6 +157,11 @@ impl WorldModelConfig {
         }
         if self.estimator_min_std <= 0.0 {
             return Err(("world_model.estimator_min_std".into(), "must be positive".into()));
+        }
+        for (key, v) in [("lambda_a", self.lambda_a), ("lambda_r", self.lambda_r), ("lambda_nn_sr", self.lambda_nn_sr)] {
+            if v < 0.0 {
+                return Err((format!("world_model.{key}"), format!("must be >= 0, got {v}")));
+            }
         }
         Ok(())
     }

@@ -2,7 +2,8 @@
 //!
 //! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
-//!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t)),
+//!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
+//!   + lambda_nn_sr I(z_nn; z_ar, z_nr)        (off by default; not in DESIGN 3.4),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
 //! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]). The
@@ -41,6 +42,8 @@ pub struct Estimators {
     action_given_state: Option<Conditional>,
     /// q(r_t | s^r_t), for the negatives of CLUB(r_t; z_an, z_nn | s^r_t).
     reward_given_sr: Option<Conditional>,
+    /// q(z_ar, z_nr | z_nn), for CLUB(z_nn; z_ar, z_nr) with shuffled negatives.
+    nn_sr: Option<Conditional>,
 }
 
 pub struct WorldModel {
@@ -96,6 +99,7 @@ impl WorldModel {
             reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
+            nn_sr: if self.cfg.lambda_nn_sr > 0.0 { make("nn_sr", r.stoch_dim(&[NN]), 0, Target::Gaussian(r.stoch_dim(REWARD_RELEVANT)))? } else { None },
         })
     }
 
@@ -215,6 +219,16 @@ impl WorldModel {
                     _ => unreachable!("every CLUB term is conditional and has its baseline"),
                 };
                 total = (total + (signed * lambda)?)?;
+            }
+            if let (Some(q), Some(z_nn)) = (&est.nn_sr, self.stacked(later, &[NN], true)?) {
+                // CLUB(z_nn; s^r) with y = z of s^r, detached: only nn is pushed to drop
+                // what it shares with the reward-relevant blocks. Negatives: y shuffled.
+                let y = self.stacked(later, REWARD_RELEVANT, true)?.expect("ar is always on").detach();
+                est_loss = (est_loss + fit_loss(q, &z_nn, &y)?)?;
+                let perm = super::mi::permutation(y.dim(0)?, &mut noise.rng, y.device())?;
+                let value = club(q, &z_nn, &y, &super::mi::shuffled(&y, &perm)?)?;
+                m.insert("mi_nn_sr".into(), value.to_scalar()?);
+                total = (total + (club_penalty(&value)? * self.cfg.lambda_nn_sr)?)?;
             }
             m.insert("estimator_fit".into(), est_loss.to_scalar()?);
         }
