@@ -86,8 +86,8 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     while True:
         try:
             cmd, arg = conn.recv()
-        except (EOFError, KeyboardInterrupt):
-            return
+        except (EOFError, ConnectionResetError, BrokenPipeError, KeyboardInterrupt):
+            return  # the parent is gone (closed, or killed): nothing to report to
         try:
             if cmd == "reset":
                 seed, episode = arg, 0
@@ -137,6 +137,8 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
                 return
             else:
                 raise ValueError(f"unknown command {cmd!r}")
+        except (ConnectionResetError, BrokenPipeError):
+            return  # the parent went away while we answered
         except Exception:
             conn.send(("error", traceback.format_exc()))
 

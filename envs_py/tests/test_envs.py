@@ -214,6 +214,19 @@ def test_dead_worker_is_reported():
     vec.close()
 
 
+def test_workers_of_a_killed_parent_exit_without_a_traceback():
+    # What a SIGKILLed `cip train` leaves: workers whose pipe to the parent is gone. They
+    # must exit, and quietly (the stderr they share is the user's terminal).
+    import subprocess
+    import sys
+
+    script = ("import os, signal, envs_py; v = envs_py.make_vector('cartpole_factors', 2); "
+              "v.reset(seed=0); v.step([0, 1]); v.step_async([0, 1]); os.kill(os.getpid(), signal.SIGKILL)")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == -9
+    assert "Traceback" not in out.stderr, out.stderr
+
+
 def test_missing_video_directory_is_named(tmp_path):
     missing = tmp_path / "nowhere"
     with pytest.raises(VideoError, match=str(missing)):
