@@ -30,7 +30,7 @@ use super::greedy_inverse::GreedyInverse;
 use super::policy::TanhNormal;
 use crate::cip::augment::partners;
 use crate::cip::causal::{swap_dims, CausalStructure};
-use crate::cip::config::{CipConfig, EmpowermentEstimate, InverseObjective};
+use crate::cip::config::{AugmentInto, CipConfig, EmpowermentEstimate, InverseObjective};
 use crate::cip::empowerment::{ForwardDynamics, InverseDynamics};
 use crate::error::Result;
 use crate::train::noise::Noise;
@@ -108,9 +108,10 @@ impl Sac {
         Ok(Tensor::from_vec(w, causal.weights.len(), device)?)
     }
 
-    /// The batch with `cip.aug_ratio` of its rows made counterfactual (Eq. 5).
+    /// The batch with `cip.aug_ratio` of its rows made counterfactual (Eq. 5), unless the
+    /// counterfactuals go into the causal buffer instead (`cip.augment_into`).
     fn augment(&self, batch: &Transitions, causal: &CausalStructure, noise: &mut Noise) -> Result<Transitions> {
-        let Some(c) = self.cip.as_ref().filter(|c| c.augment && c.aug_ratio > 0.0 && !causal.uncontrollable.is_empty()) else {
+        let Some(c) = self.cip.as_ref().filter(|c| c.augment && c.augment_into == AugmentInto::Batch && c.aug_ratio > 0.0 && !causal.uncontrollable.is_empty()) else {
             return Ok(batch.clone());
         };
         let partner = partners(batch.s.dim(0)?, c.aug_ratio, &mut noise.rng);

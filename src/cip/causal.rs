@@ -10,6 +10,7 @@
 
 use candle_core::{Device, Tensor};
 
+use super::augment::partners;
 use super::config::CausalConfig;
 use super::lingam;
 use crate::error::Result;
@@ -67,6 +68,25 @@ impl CausalStructure {
     }
 }
 
+/// Counterfactual rows for the local causal buffer (Algorithm 1, Step 1): of the [s, a, r]
+/// rows, round(ratio n) chosen at random are copied with the state dimensions `dims` taken
+/// from another row drawn at random ([`partners`]); a and r stay.
+pub fn counterfactual_rows<'a>(rows: impl ExactSizeIterator<Item = &'a Vec<f32>> + Clone, dims: &[usize], ratio: f64, rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
+    let all: Vec<&Vec<f32>> = rows.collect();
+    let partner = partners(all.len(), ratio, rng);
+    let mut out = Vec::new();
+    for (i, &p) in partner.iter().enumerate() {
+        if p as usize != i {
+            let mut row = all[i].clone();
+            for &d in dims {
+                row[d] = all[p as usize][d];
+            }
+            out.push(row);
+        }
+    }
+    out
+}
+
 /// Counterfactual transitions (Eq. 5): rows `i` with `partner[i] != i` take the dimensions
 /// `dims` of s and of s' from row `partner[i]`; nothing else changes.
 pub fn swap_dims(s: &Tensor, s_next: &Tensor, partner: &[u32], dims: &[usize]) -> Result<(Tensor, Tensor)> {
@@ -120,6 +140,19 @@ mod tests {
         assert_eq!(c.uncontrollable, vec![1, 2]);
         assert!((c.m_ar[0] - 2.0).abs() < 0.05 && (c.m_ar[1] - 0.3).abs() < 0.05, "{:?}", c.m_ar);
         assert!(c.weights[0] > c.weights[1]);
+    }
+
+    #[test]
+    fn counterfactual_rows_take_only_the_swapped_state_dimensions_from_another_row() {
+        let rows: Vec<Vec<f32>> = (0..10).map(|i| vec![i as f32, 100.0 + i as f32, 200.0 + i as f32, 300.0 + i as f32]).collect();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let made = counterfactual_rows(rows.iter(), &[1], 0.5, &mut rng);
+        assert_eq!(made.len(), 5);
+        for row in &made {
+            let i = row[0] as usize;
+            assert_eq!((row[2], row[3]), (rows[i][2], rows[i][3]), "a and r stay");
+            assert!(row[1] != rows[i][1] && rows.iter().any(|r| r[1] == row[1]), "dimension 1 comes from another row");
+        }
     }
 
     #[test]

@@ -33,6 +33,18 @@ pub enum EmpowermentEstimate {
     Model,
 }
 
+/// Where state mode puts its counterfactual transitions.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AugmentInto {
+    /// DESIGN 5.2: `cip.aug_ratio` of every SAC batch is counterfactual.
+    Batch,
+    /// Algorithm 1 Steps 1-2: at each discovery the counterfactual rows join the local
+    /// causal buffer D_c, and M^{a->r} (hence w) is learned again from D_c; the SAC batches,
+    /// drawn from the replay D (Step 3), stay real.
+    CausalBuffer,
+}
+
 /// How state mode trains the inverse dynamics model q(a | s, s') that Eq. 8 reads.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -52,6 +64,8 @@ pub struct CipConfig {
     pub augment: bool,
     /// Fraction of imagination start states (and real transitions) that are counterfactual.
     pub aug_ratio: f64,
+    /// State mode: where the counterfactual transitions go.
+    pub augment_into: AugmentInto,
     /// Causal action empowerment (CIP Sec. 4.2); `false` is the "w/o Emp" ablation.
     pub empowerment: bool,
     /// alpha of the empowered reward r + alpha E (Eq. 9).
@@ -80,6 +94,7 @@ impl Default for CipConfig {
         CipConfig {
             augment: true,
             aug_ratio: 0.5,
+            augment_into: AugmentInto::Batch,
             empowerment: true,
             alpha: 0.2,
             empowerment_estimate: EmpowermentEstimate::Sampled,

@@ -18,7 +18,8 @@ use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 
 use crate::agent::sac::Sac;
-use crate::cip::causal::CausalStructure;
+use crate::cip::causal::{counterfactual_rows, CausalStructure};
+use crate::cip::config::AugmentInto;
 use crate::config::Config;
 use crate::env::python::PyVecEnv;
 use crate::env::{ActionSpace, EnvSpec, VecEnv};
@@ -34,6 +35,14 @@ use crate::train::transitions::TransitionReplay;
 fn columns(buffer: &VecDeque<Vec<f32>>) -> Vec<Vec<f64>> {
     let width = buffer.front().map_or(0, Vec::len);
     (0..width).map(|j| buffer.iter().map(|row| row[j] as f64).collect()).collect()
+}
+
+/// Append a row to the local causal buffer D_c, dropping the oldest at `capacity`.
+fn push_bounded(local: &mut VecDeque<Vec<f32>>, row: Vec<f32>, capacity: usize) {
+    if local.len() == capacity {
+        local.pop_front();
+    }
+    local.push_back(row);
 }
 
 fn save(run: &RunDir, cfg: &Config, sac: &Sac, env_steps: u64) -> Result<()> {
@@ -128,10 +137,7 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
                 _ => s_next[i].clone(),
             };
             replay.push(&s[i], &a[i], out.reward[i], &last, out.terminated[i]);
-            if local.len() == cfg.causal.sample_size {
-                local.pop_front();
-            }
-            local.push_back(s[i].iter().chain(&a[i]).copied().chain(std::iter::once(out.reward[i])).collect());
+            push_bounded(&mut local, s[i].iter().chain(&a[i]).copied().chain(std::iter::once(out.reward[i])).collect(), cfg.causal.sample_size);
             running[i] += out.reward[i] as f64;
             if done {
                 finished.push(std::mem::take(&mut running[i]));
@@ -144,6 +150,16 @@ pub fn train(cfg: &Config, run: &mut RunDir) -> Result<()> {
             next_causal += cfg.causal.interval as u64;
             let found = Instant::now();
             causal = CausalStructure::discover(&columns(&local), s_dim, a_dim, &cfg.causal)?;
+            let c = &cfg.cip;
+            if c.augment && c.augment_into == AugmentInto::CausalBuffer && !causal.uncontrollable.is_empty() {
+                // Algorithm 1 Steps 1-2: counterfactual rows join D_c (FIFO, like real ones),
+                // and M^{a->r} is learned again from D_c.
+                for row in counterfactual_rows(local.iter(), &causal.uncontrollable, c.aug_ratio, &mut noise.rng) {
+                    push_bounded(&mut local, row, cfg.causal.sample_size);
+                }
+                let again = CausalStructure::discover(&columns(&local), s_dim, a_dim, &cfg.causal)?;
+                (causal.weights, causal.m_ar) = (again.weights, again.m_ar);
+            }
             println!(
                 "causal discovery at {env_steps} env steps ({:.2} s): action weights {:?}, |B[r, s]| {:?}, uncontrollable state dims {:?}",
                 found.elapsed().as_secs_f64(),
