@@ -119,6 +119,16 @@ impl Sac {
         Ok(Transitions { s, s_next, ..batch.clone() })
     }
 
+    /// log q(a_i | s, s') per action dimension from whichever inverse model the agent has
+    /// (maximum likelihood or Algorithm 1's phi_c); None for plain SAC.
+    fn inverse_log_prob_dims(&self, s: &Tensor, s_next: &Tensor, a: &Tensor) -> Result<Option<Tensor>> {
+        Ok(match (&self.inverse, &self.greedy) {
+            (Some(q), _) => Some(q.log_prob_dims(s, s_next, a)?),
+            (None, Some(g)) => Some(g.log_prob_dims(s, s_next, a)?),
+            (None, None) => None,
+        })
+    }
+
     /// One update of the critics, the actor, the inverse model (and alpha); the targets move
     /// every `sac.target_every` updates.
     pub fn update(&mut self, batch: &Transitions, causal: &CausalStructure, noise: &mut Noise) -> Result<BTreeMap<String, f32>> {
@@ -148,29 +158,21 @@ impl Sac {
         // Actor: min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)).
         let now = self.actor.sample(&b.s, noise)?;
         let log_pi = now.log_prob_dims.as_ref().expect("tanh-Normal");
-        let bonus = match (&self.inverse, &self.greedy) {
-            (Some(_), _) if entropies => {
-                let h_pi = weighted_entropy(log_pi, &w)?;
-                let e = (&h_pi - q_entropy.as_ref().expect("computed above"))?;
-                m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
-                h_pi
-            }
-            (Some(_), _) | (_, Some(_)) => {
-                // s' of the replayed action, or the forward model's after the sampled one.
-                let s_next = match &self.forward {
-                    Some(f) => f.predict(&b.s, &now.action)?,
-                    None => b.s_next.clone(),
-                };
-                let log_q = match (&self.inverse, &self.greedy) {
-                    (Some(q), _) => q.log_prob_dims(&b.s, &s_next, &now.action)?,
-                    (None, Some(g)) => g.log_prob_dims(&b.s, &s_next, &now.action)?,
-                    (None, None) => unreachable!("matched above"),
-                };
-                let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
-                m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
-                e
-            }
-            (None, None) => weighted_entropy(log_pi, &w)?,
+        // s' of the replayed action, or the forward model's after the sampled one.
+        let s_next = match &self.forward {
+            Some(f) => f.predict(&b.s, &now.action)?,
+            None => b.s_next.clone(),
+        };
+        let bonus = if let Some(h_q) = &q_entropy {
+            let h_pi = weighted_entropy(log_pi, &w)?;
+            m.insert("empowerment".into(), (&h_pi - h_q)?.mean_all()?.to_scalar()?);
+            h_pi
+        } else if let Some(log_q) = self.inverse_log_prob_dims(&b.s, &s_next, &now.action)? {
+            let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
+            m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
+            e
+        } else {
+            weighted_entropy(log_pi, &w)?
         };
         let actor_loss = (self.critics.online.frozen().min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
         self.actor_opt.step(&actor_loss.backward()?)?;

@@ -71,7 +71,7 @@ impl CausalStructure {
 /// Counterfactual rows for the local causal buffer (Algorithm 1, Step 1): of the [s, a, r]
 /// rows, round(ratio n) chosen at random are copied with the state dimensions `dims` taken
 /// from another row drawn at random ([`partners`]); a and r stay.
-pub fn counterfactual_rows<'a>(rows: impl ExactSizeIterator<Item = &'a Vec<f32>> + Clone, dims: &[usize], ratio: f64, rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
+pub fn counterfactual_rows<'a>(rows: impl Iterator<Item = &'a Vec<f32>>, dims: &[usize], ratio: f64, rng: &mut impl rand::Rng) -> Vec<Vec<f32>> {
     let all: Vec<&Vec<f32>> = rows.collect();
     let partner = partners(all.len(), ratio, rng);
     let mut out = Vec::new();
