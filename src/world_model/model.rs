@@ -3,7 +3,7 @@
 //! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
-//!   + lambda_nn_sr I(z_nn; z_ar, z_nr)        (off by default; not in DESIGN 3.4),
+//!   + lambda_nn_sr I(z_nn; z_ar, z_nr)        (on posterior means; off by default; not in DESIGN 3.4),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
 //! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]). The
@@ -125,6 +125,16 @@ impl WorldModel {
         Tensor::cat(&per_step, 0).map(Some)
     }
 
+    /// The posterior means of the given blocks over a rollout, stacked time-major: (T * B, Z).
+    fn posterior_means(&self, posteriors: &[Vec<Dist>], blocks: &[usize]) -> Result<Option<Tensor>> {
+        let slots: Vec<usize> = blocks.iter().filter_map(|&b| self.rssm.slot(b)).collect();
+        if slots.is_empty() {
+            return Ok(None);
+        }
+        let per_step = posteriors.iter().map(|q| Tensor::cat(&slots.iter().map(|&j| &q[j].mean).collect::<Vec<_>>(), D::Minus1)).collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&per_step, 0).map(Some)
+    }
+
     /// Filter frames (B, T, H, W, C) and the actions that led to them (B, T, A): the
     /// time-major network input (T * B, 3, H, W), the actions per step, and the rollout.
     pub fn observe(&self, obs: &Tensor, prev_actions: &Tensor, noise: &mut Noise) -> Result<(Tensor, Vec<Tensor>, Rollout)> {
@@ -220,10 +230,13 @@ impl WorldModel {
                 };
                 total = (total + (signed * lambda)?)?;
             }
-            if let (Some(q), Some(z_nn)) = (&est.nn_sr, self.stacked(later, &[NN], true)?) {
-                // CLUB(z_nn; s^r) with y = z of s^r, detached: only nn is pushed to drop
-                // what it shares with the reward-relevant blocks. Negatives: y shuffled.
-                let y = self.stacked(later, REWARD_RELEVANT, true)?.expect("ar is always on").detach();
+            let later_posteriors = &rollout.posteriors[1..];
+            if let (Some(q), Some(z_nn)) = (&est.nn_sr, self.posterior_means(later_posteriors, &[NN])?) {
+                // CLUB(z_nn; s^r) on posterior means, with y = the means of s^r, detached:
+                // only nn is pushed to drop what it shares with the reward-relevant blocks.
+                // Means, not samples: on samples the noise of 30 dimensions hid the copy
+                // from q (docs/world_model.md). Negatives: y shuffled.
+                let y = self.posterior_means(later_posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
                 est_loss = (est_loss + fit_loss(q, &z_nn, &y)?)?;
                 let perm = super::mi::permutation(y.dim(0)?, &mut noise.rng, y.device())?;
                 let value = club(q, &z_nn, &y, &super::mi::shuffled(&y, &perm)?)?;
