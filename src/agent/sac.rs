@@ -158,21 +158,24 @@ impl Sac {
         // Actor: min Q(s, a) + alpha sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)).
         let now = self.actor.sample(&b.s, noise)?;
         let log_pi = now.log_prob_dims.as_ref().expect("tanh-Normal");
-        // s' of the replayed action, or the forward model's after the sampled one.
-        let s_next = match &self.forward {
-            Some(f) => f.predict(&b.s, &now.action)?,
-            None => b.s_next.clone(),
-        };
         let bonus = if let Some(h_q) = &q_entropy {
             let h_pi = weighted_entropy(log_pi, &w)?;
             m.insert("empowerment".into(), (&h_pi - h_q)?.mean_all()?.to_scalar()?);
             h_pi
-        } else if let Some(log_q) = self.inverse_log_prob_dims(&b.s, &s_next, &now.action)? {
-            let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
-            m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
-            e
         } else {
-            weighted_entropy(log_pi, &w)?
+            // s' of the replayed action, or the forward model's after the sampled one.
+            let s_next = match &self.forward {
+                Some(f) => f.predict(&b.s, &now.action)?,
+                None => b.s_next.clone(),
+            };
+            match self.inverse_log_prob_dims(&b.s, &s_next, &now.action)? {
+                Some(log_q) => {
+                    let e = crate::cip::empowerment::weighted_empowerment(&log_q, log_pi, &w)?;
+                    m.insert("empowerment".into(), e.mean_all()?.to_scalar()?);
+                    e
+                }
+                None => weighted_entropy(log_pi, &w)?,
+            }
         };
         let actor_loss = (self.critics.online.frozen().min(&b.s, &now.action)? + (bonus * alpha)?)?.mean_all()?.neg()?;
         self.actor_opt.step(&actor_loss.backward()?)?;
