@@ -3,10 +3,10 @@
 //! reward-irrelevant blocks, and the inverse model learns real latent transitions.
 
 use candle_core::{DType, Device, Tensor};
-use ifactor_cip::agent::actor_critic::{ActorCritic, PixelAgent};
+use ifactor_cip::agent::actor_critic::{ActorCritic, PixelAgent, REAL_ACTION_MARGIN};
 use ifactor_cip::agent::config::ActorCriticConfig;
 use ifactor_cip::cip::augment::{swap_blocks, SWAPPED};
-use ifactor_cip::cip::config::CipConfig;
+use ifactor_cip::cip::config::{CipConfig, EmpowermentSpace};
 use ifactor_cip::encoder::pixel::PixelConfig;
 use ifactor_cip::env::ActionSpace;
 use ifactor_cip::train::noise::Noise;
@@ -110,9 +110,10 @@ fn an_sr_policy_imagines_the_same_rewards_from_swapped_start_states() {
 fn the_inverse_model_learns_actions_from_real_latent_transitions() {
     // h_ar,t+1 reads a_t, so the posterior transitions carry the action; q's loss falls, and
     // it assigns the true actions far more probability than shuffled ones.
-    for discrete in [true, false] {
+    // Continuous actions in both spaces of E; q of the pre-tanh space reads atanh(a).
+    for (discrete, space) in [(true, EmpowermentSpace::Action), (false, EmpowermentSpace::Action), (false, EmpowermentSpace::PreTanh)] {
         let model = small_model(PixelAgent::Cip, discrete);
-        let mut ac = small_agent(PixelAgent::Cip, &model, discrete, CipConfig::default());
+        let mut ac = small_agent(PixelAgent::Cip, &model, discrete, CipConfig { empowerment_space: space, ..CipConfig::default() });
         let mut noise = Noise::new(4);
         let (rollout, acts) = posterior(&model, discrete, &mut noise);
         let first = ac.update(&model, &rollout, &acts, &mut noise).unwrap()["inverse_loss"];
@@ -120,16 +121,19 @@ fn the_inverse_model_learns_actions_from_real_latent_transitions() {
         for _ in 0..150 {
             last = ac.update(&model, &rollout, &acts, &mut noise).unwrap()["inverse_loss"];
         }
-        assert!(last < first - 0.3, "discrete={discrete}: inverse loss {first} -> {last}");
+        assert!(last < first - 0.3, "discrete={discrete} {space:?}: inverse loss {first} -> {last}");
         let (q, blocks) = ac.inverse.as_ref().unwrap();
         let f = |s: &State| model.rssm.feature(s, blocks).unwrap().unwrap();
         let (s, s1) = (Tensor::cat(&rollout.states[..4].iter().map(f).collect::<Vec<_>>(), 0).unwrap(), Tensor::cat(&rollout.states[1..].iter().map(f).collect::<Vec<_>>(), 0).unwrap());
         let a: Vec<Tensor> = (1..5).map(|t| acts.narrow(1, t, 1).unwrap().squeeze(1).unwrap()).collect();
-        let a = Tensor::cat(&a, 0).unwrap();
+        let mut a = Tensor::cat(&a, 0).unwrap();
+        if space == EmpowermentSpace::PreTanh {
+            a = ifactor_cip::agent::policy::atanh(&a, REAL_ACTION_MARGIN).unwrap();
+        }
         let rows = a.dim(0).unwrap() as u32;
         let shuffled = a.index_select(&Tensor::new((0..rows).map(|i| (i + 7) % rows).collect::<Vec<_>>().as_slice(), &Device::Cpu).unwrap(), 0).unwrap();
         let mean = |a: &Tensor| q.log_prob(&s, &s1, a).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
         let margin = mean(&a) - mean(&shuffled);
-        assert!(margin > 0.3, "discrete={discrete}: the true actions beat shuffled ones by only {margin} nats");
+        assert!(margin > 0.3, "discrete={discrete} {space:?}: the true actions beat shuffled ones by only {margin} nats");
     }
 }

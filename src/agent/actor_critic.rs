@@ -23,11 +23,11 @@ use std::collections::BTreeMap;
 use candle_core::{Device, Module, Tensor};
 
 use super::config::ActorCriticConfig;
-use super::policy::{Actor, Sample};
+use super::policy::{atanh, Actor, Sample};
 use super::returns::lambda_returns;
 use super::value::Value;
 use crate::cip::augment::{counterfactual, partners, swap_blocks, SWAPPED};
-use crate::cip::config::{CipConfig, InverseInput};
+use crate::cip::config::{CipConfig, EmpowermentSpace, InverseInput};
 use crate::cip::empowerment::{empowered_reward, empowerment, InverseDynamics};
 use crate::env::ActionSpace;
 use crate::error::Result;
@@ -40,6 +40,10 @@ use crate::world_model::model::WorldModel;
 use crate::world_model::rssm::{Rollout, Rssm, State, REWARD_RELEVANT};
 
 const ALL: &[usize] = &[AR, NR, AN, NN];
+
+/// Real actions, often clipped to +-1 by the exploration noise, are clipped to 1 - this
+/// before atanh when q reads pre-tanh actions (|u| <= 3.8).
+pub const REAL_ACTION_MARGIN: f64 = 1e-3;
 
 /// The pixel agents (DESIGN 5.1).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -179,14 +183,25 @@ impl ActorCritic {
         Ok(out)
     }
 
-    /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along an imagined rollout (Eq. 8).
+    /// q reads and the actor's samples are scored in pre-tanh space (`cip.empowerment_space`).
+    fn pre_tanh(&self) -> bool {
+        self.cip.as_ref().is_some_and(|c| c.empowerment_space == EmpowermentSpace::PreTanh) && matches!(self.actor, Actor::Continuous(_))
+    }
+
+    /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along an imagined rollout (Eq. 8),
+    /// in the space of `cip.empowerment_space`.
     fn empowerment(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<Vec<Tensor>>> {
         let Some((q, blocks)) = &self.inverse else { return Ok(None) };
         let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature(s, blocks)?.expect("ar is always on")) };
         (0..traj.samples.len())
             .map(|t| {
-                let log_q = q.log_prob(&f(&traj.states[t])?, &f(&traj.states[t + 1])?, &traj.samples[t].action)?;
-                Ok(empowerment(&log_q, &traj.samples[t].log_prob)?)
+                let sample = &traj.samples[t];
+                let (a, log_pi) = match (&sample.pre_tanh, self.pre_tanh()) {
+                    (Some((u, log_pi_u)), true) => (u, log_pi_u),
+                    _ => (&sample.action, &sample.log_prob),
+                };
+                let log_q = q.log_prob(&f(&traj.states[t])?, &f(&traj.states[t + 1])?, a)?;
+                Ok(empowerment(&log_q, log_pi)?)
             })
             .collect::<Result<Vec<_>>>()
             .map(Some)
@@ -210,7 +225,10 @@ impl ActorCritic {
         };
         let now: Vec<Tensor> = posterior.states[..t_len - 1].iter().map(&view).collect::<Result<_>>()?;
         let next: Vec<Tensor> = posterior.states[1..].iter().map(&view).collect::<Result<_>>()?;
-        let actions = Tensor::cat(&prev_actions[1..], 0)?;
+        let mut actions = Tensor::cat(&prev_actions[1..], 0)?;
+        if self.pre_tanh() {
+            actions = atanh(&actions, REAL_ACTION_MARGIN)?;
+        }
         Ok(Some(q.loss(&Tensor::cat(&now, 0)?, &Tensor::cat(&next, 0)?, &actions)?))
     }
 

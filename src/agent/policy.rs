@@ -16,6 +16,12 @@ fn log_tanh_jacobian(u: &Tensor) -> Result<Tensor> {
     ((softplus(&(u * -2.0)?)?.neg()? - u)? + std::f64::consts::LN_2)? * 2.0
 }
 
+/// atanh(a) of actions clipped to 1 - `margin` in magnitude.
+pub fn atanh(a: &Tensor, margin: f64) -> Result<Tensor> {
+    let a = a.clamp(-1.0 + margin, 1.0 - margin)?;
+    ((&a + 1.0)?.log()? - (a.neg()? + 1.0)?.log()?)? * 0.5
+}
+
 /// A sampled action with its log-probability, per dimension where that is defined.
 pub struct Sample {
     /// The action the env takes: in [-1, 1] for tanh-Normal, one-hot for categorical.
@@ -27,6 +33,9 @@ pub struct Sample {
     pub log_prob_dims: Option<Tensor>,
     /// Entropy of the categorical distribution (B,), for the entropy bonus.
     pub entropy: Option<Tensor>,
+    /// The tanh-Normal's pre-tanh draw u (B, A) and its Gaussian log-density summed over
+    /// dimensions (B,): log pi(a | s) without the tanh correction.
+    pub pre_tanh: Option<(Tensor, Tensor)>,
 }
 
 /// pi(a | s) = tanh(N(mean(s), std(s))), std = softplus(.) + min_std.
@@ -54,8 +63,9 @@ impl TanhNormal {
         let eps = noise.normal(mean.shape(), mean.device())?;
         let u = (&mean + (&std * &eps)?)?;
         let gauss = (((eps.sqr()? * -0.5)? - std.log()?)? - 0.5 * (2.0 * std::f64::consts::PI).ln())?;
-        let dims = (gauss - log_tanh_jacobian(&u)?)?;
-        Ok(Sample { action: u.tanh()?, log_prob: dims.sum(D::Minus1)?, log_prob_dims: Some(dims), entropy: None })
+        let dims = (&gauss - log_tanh_jacobian(&u)?)?;
+        let action = u.tanh()?;
+        Ok(Sample { action, log_prob: dims.sum(D::Minus1)?, log_prob_dims: Some(dims), entropy: None, pre_tanh: Some((u, gauss.sum(D::Minus1)?)) })
     }
 
     /// The deterministic action tanh(mean), for evaluation.
@@ -68,8 +78,7 @@ impl TanhNormal {
     /// 1 - 1e-6 in magnitude before atanh.
     pub fn log_prob_dims(&self, s: &Tensor, a: &Tensor) -> Result<Tensor> {
         let (mean, std) = self.stats(s)?;
-        let a = a.clamp(-1.0 + 1e-6, 1.0 - 1e-6)?;
-        let u = (((&a + 1.0)?.log()? - (a.neg()? + 1.0)?.log()?)? * 0.5)?;
+        let u = atanh(a, 1e-6)?;
         let jacobian = log_tanh_jacobian(&u)?;
         crate::world_model::mi::gaussian_log_prob_dims(&u, &mean, &std)? - jacobian
     }
@@ -123,7 +132,7 @@ impl OneHotCategorical {
         let log_prob = (&hard * &logp)?.sum(D::Minus1)?;
         let entropy = (&probs * &logp)?.sum(D::Minus1)?.neg()?;
         let action = if self.straight_through { (&hard + (&probs - probs.detach())?)? } else { hard };
-        Ok(Sample { action, log_prob, log_prob_dims: None, entropy: Some(entropy) })
+        Ok(Sample { action, log_prob, log_prob_dims: None, entropy: Some(entropy), pre_tanh: None })
     }
 
     /// The most probable action, one-hot, for evaluation.
@@ -256,6 +265,13 @@ mod tests {
         // The per-dimension log-probs add up to the joint one.
         let joint = sample.log_prob_dims.unwrap().sum(D::Minus1).unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(joint, sample.log_prob.to_vec1::<f32>().unwrap());
+        // The pre-tanh draw: a = tanh(u), and log pi(a) = log N(u) - sum log(1 - tanh(u)^2).
+        let (u, log_n) = sample.pre_tanh.unwrap();
+        assert_eq!(u.tanh().unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap(), a);
+        let corrected = (log_n - log_tanh_jacobian(&u).unwrap().sum(D::Minus1).unwrap()).unwrap().to_vec1::<f32>().unwrap();
+        for (c, j) in corrected.iter().zip(&joint) {
+            assert!((c - j).abs() < 1e-4 * (1.0 + j.abs()), "{c} vs {j}");
+        }
     }
 
     #[test]

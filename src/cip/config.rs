@@ -12,6 +12,22 @@ pub enum InverseInput {
     All,
 }
 
+/// Where pixel mode's E_t = log q(a | s, s') - log pi(a | s) of a tanh-Normal actor is
+/// computed. The mutual information I(a; s' | s) is the same in either space, since
+/// a = tanh(u) is a bijection; the two Barber-Agakov estimates of it are not.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EmpowermentSpace {
+    /// q is a Gaussian over the action a in [-1, 1], and log pi carries the tanh
+    /// correction -sum log(1 - a^2). That correction grows without bound as the actor
+    /// saturates, while log q stays bounded, so E rewards unsaturated actions above all.
+    Action,
+    /// q is a Gaussian over u = atanh(a), and log pi is the pre-tanh Gaussian density: a
+    /// tanh-squashed q, whose tanh correction cancels the actor's. Real actions are clipped
+    /// to 1 - 1e-3 in magnitude (|u| <= 3.8) before atanh.
+    PreTanh,
+}
+
 /// How state mode estimates the empowerment H_w(pi(.|s)) - H_w(q(.|s, s')) of Eq. 8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -70,6 +86,8 @@ pub struct CipConfig {
     pub empowerment: bool,
     /// alpha of the empowered reward r + alpha E (Eq. 9).
     pub alpha: f64,
+    /// Pixel mode, continuous actions: the space E is computed in.
+    pub empowerment_space: EmpowermentSpace,
     /// State mode: how E is estimated (pixel mode imagines s' from the sampled action, and
     /// uses log q - log pi).
     pub empowerment_estimate: EmpowermentEstimate,
@@ -97,6 +115,7 @@ impl Default for CipConfig {
             augment_into: AugmentInto::Batch,
             empowerment: true,
             alpha: 0.2,
+            empowerment_space: EmpowermentSpace::Action,
             empowerment_estimate: EmpowermentEstimate::Sampled,
             inverse_objective: InverseObjective::Likelihood,
             mask_instead: false,
