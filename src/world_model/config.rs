@@ -77,10 +77,11 @@ pub struct WorldModelConfig {
     pub lambda_a: f64,
     /// Weight of the reward mutual-information terms.
     pub lambda_r: f64,
-    /// Weight of CLUB(z_nn; z_ar, z_nr) on the posterior means, an unconditional term that
-    /// DESIGN 3.4 does not have (0 turns it off): the uncontrollable, reward-irrelevant block
-    /// shares nothing with the reward-relevant ones. The conditional terms cannot see a redundant copy of s^r in
-    /// nn (given s_t-1 and s^r_t it tells nothing more about a or r); this term prices it.
+    /// Weight of the mean squared cross-correlation between the posterior features of nn
+    /// and of s^r, a term DESIGN 3.4 does not have (0 turns it off): the uncontrollable,
+    /// reward-irrelevant block shares nothing with the reward-relevant ones. The conditional
+    /// MI terms cannot see a redundant copy of s^r in nn (given s_t-1 and s^r_t it tells
+    /// nothing more about a or r); this term prices a linear one.
     pub lambda_nn_sr: f64,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,

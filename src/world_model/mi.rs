@@ -154,6 +154,19 @@ pub fn club_penalty(estimate: &Tensor) -> Result<Tensor> {
     estimate.relu()
 }
 
+/// The mean over column pairs of the squared correlation between x (N, P) and y (N, Q):
+/// a measure of linear dependence that needs no fitted q. About 1 / N for independent
+/// columns, 1 where every column of x is an affine function of every column of y.
+pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let standardise = |v: &Tensor| -> Result<Tensor> {
+        let centred = v.broadcast_sub(&v.mean_keepdim(0)?)?;
+        let std = (centred.sqr()?.mean_keepdim(0)? + 1e-6)?.sqrt()?;
+        centred.broadcast_div(&std)
+    };
+    let n = x.dim(0)? as f64;
+    (standardise(x)?.t()?.matmul(&standardise(y)?)? / n)?.sqr()?.mean_all()
+}
+
 /// A uniformly random permutation of 0..n as a u32 index tensor, from a seeded RNG.
 pub fn permutation(n: usize, rng: &mut impl rand::Rng, device: &candle_core::Device) -> Result<Tensor> {
     let mut idx: Vec<u32> = (0..n as u32).collect();
@@ -184,6 +197,21 @@ mod tests {
         }
         let t = |v| Tensor::from_vec(v, (n, DIM), &Device::Cpu).unwrap();
         (t(x), t(y))
+    }
+
+    #[test]
+    fn squared_cross_correlation_has_the_closed_form_value() {
+        // corr(x_i, y_i) = RHO and corr(x_i, y_j) = 0 for i != j: the mean of the four
+        // squared correlations is RHO^2 / 2; a scaled, shifted y changes nothing, and
+        // independent columns give about 1 / n.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (x, y) = correlated(20_000, &mut rng);
+        let value = |x: &Tensor, y: &Tensor| squared_cross_correlation(x, y).unwrap().to_scalar::<f32>().unwrap() as f64;
+        let expected = RHO * RHO / DIM as f64;
+        assert!((value(&x, &y) - expected).abs() < 0.01, "{} vs {expected}", value(&x, &y));
+        assert!((value(&x, &((&y * 3.0).unwrap() + 5.0).unwrap()) - value(&x, &y)).abs() < 1e-4);
+        let (_, independent) = correlated(20_000, &mut rng);
+        assert!(value(&x, &independent) < 0.001, "{}", value(&x, &independent));
     }
 
     fn trained_q() -> (Conditional, rand_chacha::ChaCha8Rng) {

@@ -3,10 +3,12 @@
 //! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
-//!   + lambda_nn_sr I(z_nn; z_ar, z_nr)        (on posterior means; off by default; not in DESIGN 3.4),
+//!   + lambda_nn_sr corr^2(nn; s^r)            (off by default; not in DESIGN 3.4),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
-//! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]). The
+//! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]); corr^2 is the mean
+//! squared cross-correlation of the posterior features [h, mean z] of nn and of s^r
+//! ([`super::mi::squared_cross_correlation`]). The
 //! conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -16,7 +18,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, club_penalty, fit_loss, Conditional, Target};
+use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -42,8 +44,6 @@ pub struct Estimators {
     action_given_state: Option<Conditional>,
     /// q(r_t | s^r_t), for the negatives of CLUB(r_t; z_an, z_nn | s^r_t).
     reward_given_sr: Option<Conditional>,
-    /// q(z_ar, z_nr | z_nn), for CLUB(z_nn; z_ar, z_nr) with shuffled negatives.
-    nn_sr: Option<Conditional>,
 }
 
 pub struct WorldModel {
@@ -99,7 +99,6 @@ impl WorldModel {
             reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
-            nn_sr: if self.cfg.lambda_nn_sr > 0.0 { make("nn_sr", r.stoch_dim(&[NN]), 0, Target::Gaussian(r.stoch_dim(REWARD_RELEVANT)))? } else { None },
         })
     }
 
@@ -125,13 +124,14 @@ impl WorldModel {
         Tensor::cat(&per_step, 0).map(Some)
     }
 
-    /// The posterior means of the given blocks over a rollout, stacked time-major: (T * B, Z).
-    fn posterior_means(&self, posteriors: &[Vec<Dist>], blocks: &[usize]) -> Result<Option<Tensor>> {
+    /// [h, posterior mean of z] of the given blocks over a rollout, stacked time-major:
+    /// (T * B, F), or None if none of them is on.
+    fn posterior_features(&self, states: &[State], posteriors: &[Vec<Dist>], blocks: &[usize]) -> Result<Option<Tensor>> {
         let slots: Vec<usize> = blocks.iter().filter_map(|&b| self.rssm.slot(b)).collect();
         if slots.is_empty() {
             return Ok(None);
         }
-        let per_step = posteriors.iter().map(|q| Tensor::cat(&slots.iter().map(|&j| &q[j].mean).collect::<Vec<_>>(), D::Minus1)).collect::<Result<Vec<_>>>()?;
+        let per_step = states.iter().zip(posteriors).map(|(s, q)| Tensor::cat(&slots.iter().flat_map(|&j| [&s.h[j], &q[j].mean]).collect::<Vec<_>>(), D::Minus1)).collect::<Result<Vec<_>>>()?;
         Tensor::cat(&per_step, 0).map(Some)
     }
 
@@ -230,18 +230,16 @@ impl WorldModel {
                 };
                 total = (total + (signed * lambda)?)?;
             }
+            // Logged whenever nn is on; priced only with lambda_nn_sr > 0. s^r detached: only
+            // nn is pushed to drop what it shares with s^r.
             let later_posteriors = &rollout.posteriors[1..];
-            if let (Some(q), Some(z_nn)) = (&est.nn_sr, self.posterior_means(later_posteriors, &[NN])?) {
-                // CLUB(z_nn; s^r) on posterior means, with y = the means of s^r, detached:
-                // only nn is pushed to drop what it shares with the reward-relevant blocks.
-                // Means, not samples: on samples the noise of 30 dimensions hid the copy
-                // from q (docs/world_model.md). Negatives: y shuffled.
-                let y = self.posterior_means(later_posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
-                est_loss = (est_loss + fit_loss(q, &z_nn, &y)?)?;
-                let perm = super::mi::permutation(y.dim(0)?, &mut noise.rng, y.device())?;
-                let value = club(q, &z_nn, &y, &super::mi::shuffled(&y, &perm)?)?;
-                m.insert("mi_nn_sr".into(), value.to_scalar()?);
-                total = (total + (club_penalty(&value)? * self.cfg.lambda_nn_sr)?)?;
+            if let Some(nn) = self.posterior_features(later, later_posteriors, &[NN])? {
+                let sr = self.posterior_features(later, later_posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
+                let value = squared_cross_correlation(&nn, &sr)?;
+                m.insert("corr_nn_sr".into(), value.to_scalar()?);
+                if self.cfg.lambda_nn_sr > 0.0 {
+                    total = (total + (value * self.cfg.lambda_nn_sr)?)?;
+                }
             }
             m.insert("estimator_fit".into(), est_loss.to_scalar()?);
         }
