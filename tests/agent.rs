@@ -137,3 +137,19 @@ fn the_inverse_model_learns_actions_from_real_latent_transitions() {
         assert!(margin > 0.3, "discrete={discrete} {space:?}: the true actions beat shuffled ones by only {margin} nats");
     }
 }
+
+#[test]
+fn more_inverse_steps_per_update_fit_q_faster() {
+    let model = small_model(PixelAgent::Cip, false);
+    let (rollout, acts) = posterior(&model, false, &mut Noise::new(4));
+    let fitted = |steps: usize| {
+        let mut ac = small_agent(PixelAgent::Cip, &model, false, CipConfig { inverse_updates: steps, ..CipConfig::default() });
+        let mut noise = Noise::new(6);
+        for _ in 0..20 {
+            ac.update(&model, &rollout, &acts, &mut noise).unwrap();
+        }
+        ac.update(&model, &rollout, &acts, &mut noise).unwrap()["inverse_loss"]
+    };
+    let (one, five) = (fitted(1), fitted(5));
+    assert!(five < one - 0.3, "inverse loss after 20 updates: {one} with 1 step each, {five} with 5");
+}

@@ -16,7 +16,8 @@
 //!    advantages standardised over the batch). Both add an entropy bonus. The value
 //!    regresses on the returns.
 //! 5. `cip`: the inverse model q is fitted by maximum likelihood on real posterior
-//!    transitions, with the same swap applied to s_t and s_t+1 of a transition.
+//!    transitions, with the same swap applied to s_t and s_t+1 of a transition
+//!    (`cip.inverse_updates` Adam steps).
 
 use std::collections::BTreeMap;
 
@@ -207,11 +208,12 @@ impl ActorCritic {
             .map(Some)
     }
 
-    /// The inverse model's maximum-likelihood loss on the real transitions of a posterior
-    /// rollout (rows of `prev_actions[t]` are the actions that led to frame t), with rows
-    /// taking the swapped blocks of `partner` (one per sequence, the same at every step).
-    fn inverse_loss(&self, rssm: &Rssm, posterior: &Rollout, prev_actions: &[Tensor], partner: Option<&[u32]>) -> Result<Option<Tensor>> {
-        let Some((q, blocks)) = &self.inverse else { return Ok(None) };
+    /// The real transitions of a posterior rollout as q's inputs and targets, (s_t, s_t+1,
+    /// a_t) stacked and detached (rows of `prev_actions[t]` are the actions that led to
+    /// frame t), with rows taking the swapped blocks of `partner` (one per sequence, the
+    /// same at every step).
+    fn inverse_data(&self, rssm: &Rssm, posterior: &Rollout, prev_actions: &[Tensor], partner: Option<&[u32]>) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+        let Some((_, blocks)) = &self.inverse else { return Ok(None) };
         let t_len = posterior.states.len();
         if t_len < 2 {
             return Ok(None);
@@ -229,7 +231,26 @@ impl ActorCritic {
         if self.pre_tanh() {
             actions = atanh(&actions, REAL_ACTION_MARGIN)?;
         }
-        Ok(Some(q.loss(&Tensor::cat(&now, 0)?, &Tensor::cat(&next, 0)?, &actions)?))
+        Ok(Some((Tensor::cat(&now, 0)?, Tensor::cat(&next, 0)?, actions)))
+    }
+
+    /// `cip.inverse_updates` maximum-likelihood steps of q on real transitions; the first
+    /// step's loss goes to `m`.
+    fn fit_inverse(&mut self, data: &(Tensor, Tensor, Tensor), m: &mut BTreeMap<String, f32>) -> Result<()> {
+        let (Some((q, _)), Some(opt), Some(cip)) = (&self.inverse, self.inverse_opt.as_mut(), &self.cip) else { return Ok(()) };
+        let (s, s_next, a) = data;
+        for step in 0..cip.inverse_updates {
+            let loss = q.loss(s, s_next, a)?;
+            let l = loss.to_scalar::<f32>()?;
+            if step == 0 {
+                m.insert("inverse_loss".into(), l);
+            }
+            if !l.is_finite() {
+                break;
+            }
+            opt.step(&loss.backward()?)?;
+        }
+        Ok(())
     }
 
     /// One actor, value (and inverse model) update from the posterior rollout of a
@@ -285,7 +306,7 @@ impl ActorCritic {
             (score * &w)?.mean_all()?.neg()?
         };
         let value_loss = (((predicted - ret.detach())?.sqr()? * &w)?.mean_all()? * 0.5)?;
-        let inverse_loss = self.inverse_loss(rssm, posterior, &prev_actions, seq_partner.as_deref())?;
+        let inverse_data = self.inverse_data(rssm, posterior, &prev_actions, seq_partner.as_deref())?;
 
         let (a, v) = (actor_loss.to_scalar::<f32>()?, value_loss.to_scalar::<f32>()?);
         m.insert("actor_loss".into(), a);
@@ -304,12 +325,8 @@ impl ActorCritic {
         let vars: Vec<_> = self.value_opt.vars().cloned().collect();
         m.insert("value_grad_norm".into(), clip_grad_norm(&mut grads, &vars, self.cfg.grad_clip)? as f32);
         self.value_opt.step(&grads)?;
-        if let (Some(loss), Some(opt)) = (inverse_loss, self.inverse_opt.as_mut()) {
-            let l = loss.to_scalar::<f32>()?;
-            m.insert("inverse_loss".into(), l);
-            if l.is_finite() {
-                opt.step(&loss.backward()?)?;
-            }
+        if let Some(data) = &inverse_data {
+            self.fit_inverse(data, &mut m)?;
         }
         self.updates += 1;
         if self.updates % self.cfg.target_every as u64 == 0 {

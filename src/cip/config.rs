@@ -102,6 +102,10 @@ pub struct CipConfig {
     pub inverse_input: InverseInput,
     pub inverse_hidden: Vec<usize>,
     pub inverse_lr: f64,
+    /// Pixel mode: Adam steps of q per agent update, all on that update's real transitions.
+    /// A CPU-scale run makes a few hundred updates; with one step each, q never learns to
+    /// read a_t from (s_t, s_t+1), and E_t then only pulls pi toward the replay's actions.
+    pub inverse_updates: usize,
     /// Smallest std of the inverse model's Gaussian over continuous actions. log q, and so
     /// E_t, is at most -log(min_std) - 0.92 per action dimension.
     pub inverse_min_std: f64,
@@ -123,6 +127,7 @@ impl Default for CipConfig {
             inverse_input: InverseInput::Ar,
             inverse_hidden: vec![256, 256],
             inverse_lr: 3e-4,
+            inverse_updates: 1,
             inverse_min_std: 1e-3,
         }
     }
@@ -138,6 +143,9 @@ impl CipConfig {
         }
         if self.inverse_lr <= 0.0 {
             return Err(("cip.inverse_lr".into(), "must be positive".into()));
+        }
+        if self.inverse_updates == 0 {
+            return Err(("cip.inverse_updates".into(), "must be at least 1".into()));
         }
         if self.inverse_objective == InverseObjective::Q && self.empowerment_estimate != EmpowermentEstimate::Sampled {
             return Err(("cip.inverse_objective".into(), "\"q\" (Algorithm 1's phi_c) works with cip.empowerment_estimate = \"sampled\" only".into()));
