@@ -24,8 +24,12 @@ fn space(discrete: bool) -> ActionSpace {
 }
 
 fn small_model(agent: PixelAgent, discrete: bool) -> WorldModel {
-    let base = WorldModelConfig { continuation: true, hidden: 32, head_hidden: vec![32], vis_frames: 0, ..Default::default() };
-    let mut cfg = if agent == PixelAgent::Dreamer { WorldModelConfig { continuation: true, hidden: 32, head_hidden: vec![32], vis_frames: 0, ..WorldModelConfig::dreamer(32, 8) } } else { base };
+    small_model_with(agent, discrete, true)
+}
+
+fn small_model_with(agent: PixelAgent, discrete: bool, continuation: bool) -> WorldModel {
+    let base = WorldModelConfig { continuation, hidden: 32, head_hidden: vec![32], vis_frames: 0, ..Default::default() };
+    let mut cfg = if agent == PixelAgent::Dreamer { WorldModelConfig { continuation, hidden: 32, head_hidden: vec![32], vis_frames: 0, ..WorldModelConfig::dreamer(32, 8) } } else { base };
     cfg.pixels = PixelConfig { depth: 4, ..PixelConfig::default() };
     WorldModel::new(Params::new(0).builder(&Device::Cpu), &cfg, 2, discrete).unwrap()
 }
@@ -152,4 +156,23 @@ fn more_inverse_steps_per_update_fit_q_faster() {
     };
     let (one, five) = (fitted(1), fitted(5));
     assert!(five < one - 0.3, "inverse loss after 20 updates: {one} with 1 step each, {five} with 5");
+}
+
+#[test]
+fn a_detached_empowerment_moves_the_value_but_not_the_actor() {
+    // One update from the same start, on a task that does not terminate: with E detached,
+    // the actor takes alpha = 0's step (up to rounding), while the value, which learns the
+    // empowered returns, does not. (With a continuation head, E still weighs dc/dtheta.)
+    let model = small_model_with(PixelAgent::Cip, false, false);
+    let (rollout, acts) = posterior(&model, false, &mut Noise::new(4));
+    let after = |alpha: f64, detach: bool| {
+        let mut ac = small_agent(PixelAgent::Cip, &model, false, CipConfig { alpha, detach_empowerment: detach, ..CipConfig::default() });
+        ac.update(&model, &rollout, &acts, &mut Noise::new(6)).unwrap();
+        (flat(&ac.actor_params), flat(&ac.value.params))
+    };
+    let gap = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+    let (plain, detached, attached) = (after(0.0, true), after(5.0, true), after(5.0, false));
+    assert!(gap(&detached.0, &plain.0) < 1e-6, "a detached E moved the actor by {}", gap(&detached.0, &plain.0));
+    assert!(gap(&attached.0, &plain.0) > 1e-4, "an attached E did not reach the actor");
+    assert!(gap(&detached.1, &plain.1) > 1e-4, "the value did not see E");
 }

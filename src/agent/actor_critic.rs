@@ -274,9 +274,12 @@ impl ActorCritic {
         let h = traj.samples.len();
         let mut rewards = traj.rewards.clone();
         m.insert("imag_reward".into(), mean_of(&rewards)?.to_scalar()?);
-        if let Some(emp) = self.empowerment(rssm, &traj)? {
-            let alpha = self.cip.as_ref().map_or(0.0, |c| c.alpha);
+        if let (Some(mut emp), Some(cip)) = (self.empowerment(rssm, &traj)?, &self.cip) {
+            let alpha = cip.alpha;
             m.insert("empowerment".into(), mean_of(&emp)?.to_scalar()?);
+            if cip.detach_empowerment {
+                emp = emp.iter().map(Tensor::detach).collect();
+            }
             rewards = rewards.iter().zip(&emp).map(|(r, e)| empowered_reward(r, e, alpha)).collect::<candle_core::Result<_>>()?;
         }
         // The value and its target over every imagined state in one pass each: (H + 1) x N.

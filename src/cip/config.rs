@@ -88,6 +88,12 @@ pub struct CipConfig {
     pub alpha: f64,
     /// Pixel mode, continuous actions: the space E is computed in.
     pub empowerment_space: EmpowermentSpace,
+    /// Pixel mode: alpha E_t joins the imagined reward detached. The value learns the
+    /// empowered returns and the actor sees E only through the value's bootstraps, as
+    /// CIP-SAC's actor sees it through Q (Eq. 9); E's -log pi then no longer acts on the
+    /// actor as an entropy bonus. `false`: E's gradient reaches the actor through the
+    /// dynamics, as the task reward's does.
+    pub detach_empowerment: bool,
     /// State mode: how E is estimated (pixel mode imagines s' from the sampled action, and
     /// uses log q - log pi).
     pub empowerment_estimate: EmpowermentEstimate,
@@ -120,6 +126,7 @@ impl Default for CipConfig {
             empowerment: true,
             alpha: 0.2,
             empowerment_space: EmpowermentSpace::Action,
+            detach_empowerment: false,
             empowerment_estimate: EmpowermentEstimate::Sampled,
             inverse_objective: InverseObjective::Likelihood,
             mask_instead: false,
