@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use ifactor_cip::agent::actor_critic::{ActorCritic, PixelAgent, REAL_ACTION_MARGIN};
 use ifactor_cip::agent::config::ActorCriticConfig;
 use ifactor_cip::cip::augment::{swap_blocks, SWAPPED};
-use ifactor_cip::cip::config::{CipConfig, EmpowermentSpace};
+use ifactor_cip::cip::config::{CipConfig, EmpowermentSpace, InverseData};
 use ifactor_cip::encoder::pixel::PixelConfig;
 use ifactor_cip::env::ActionSpace;
 use ifactor_cip::train::noise::Noise;
@@ -175,4 +175,18 @@ fn a_detached_empowerment_moves_the_value_but_not_the_actor() {
     assert!(gap(&detached.0, &plain.0) < 1e-6, "a detached E moved the actor by {}", gap(&detached.0, &plain.0));
     assert!(gap(&attached.0, &plain.0) > 1e-4, "an attached E did not reach the actor");
     assert!(gap(&detached.1, &plain.1) > 1e-4, "the value did not see E");
+}
+
+#[test]
+fn the_inverse_model_learns_the_actors_actions_from_imagined_transitions() {
+    let model = small_model(PixelAgent::Cip, false);
+    let (rollout, acts) = posterior(&model, false, &mut Noise::new(4));
+    let mut ac = small_agent(PixelAgent::Cip, &model, false, CipConfig { inverse_data: InverseData::Imagined, ..CipConfig::default() });
+    let mut noise = Noise::new(6);
+    let first = ac.update(&model, &rollout, &acts, &mut noise).unwrap();
+    let mut last = first.clone();
+    for _ in 0..60 {
+        last = ac.update(&model, &rollout, &acts, &mut noise).unwrap();
+    }
+    assert!(last["inverse_loss"] < first["inverse_loss"] - 0.3, "inverse loss {} -> {}", first["inverse_loss"], last["inverse_loss"]);
 }

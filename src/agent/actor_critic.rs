@@ -28,7 +28,7 @@ use super::policy::{atanh, Actor, Sample};
 use super::returns::lambda_returns;
 use super::value::Value;
 use crate::cip::augment::{counterfactual, partners, swap_blocks, SWAPPED};
-use crate::cip::config::{CipConfig, EmpowermentSpace, InverseInput};
+use crate::cip::config::{CipConfig, EmpowermentSpace, InverseData, InverseInput};
 use crate::cip::empowerment::{empowered_reward, empowerment, InverseDynamics};
 use crate::env::ActionSpace;
 use crate::error::Result;
@@ -189,6 +189,26 @@ impl ActorCritic {
         self.cip.as_ref().is_some_and(|c| c.empowerment_space == EmpowermentSpace::PreTanh) && matches!(self.actor, Actor::Continuous(_))
     }
 
+    /// A sample's action and log pi in the space of `cip.empowerment_space`.
+    fn scored<'a>(&self, sample: &'a Sample) -> (&'a Tensor, &'a Tensor) {
+        match (&sample.pre_tanh, self.pre_tanh()) {
+            (Some((u, log_pi_u)), true) => (u, log_pi_u),
+            _ => (&sample.action, &sample.log_prob),
+        }
+    }
+
+    /// q's inputs and targets from an imagined rollout, detached: (s_t, s_t+1, a_t) of its
+    /// H steps stacked (`cip.inverse_data = "imagined"`).
+    fn imagined_inverse_data(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+        let Some((_, blocks)) = &self.inverse else { return Ok(None) };
+        let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature(s, blocks)?.expect("ar is always on").detach()) };
+        let h = traj.samples.len();
+        let now = traj.states[..h].iter().map(&f).collect::<Result<Vec<_>>>()?;
+        let next = traj.states[1..].iter().map(&f).collect::<Result<Vec<_>>>()?;
+        let actions: Vec<Tensor> = traj.samples.iter().map(|s| self.scored(s).0.detach()).collect();
+        Ok(Some((Tensor::cat(&now, 0)?, Tensor::cat(&next, 0)?, Tensor::cat(&actions, 0)?)))
+    }
+
     /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along an imagined rollout (Eq. 8),
     /// in the space of `cip.empowerment_space`.
     fn empowerment(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<Vec<Tensor>>> {
@@ -196,11 +216,7 @@ impl ActorCritic {
         let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature(s, blocks)?.expect("ar is always on")) };
         (0..traj.samples.len())
             .map(|t| {
-                let sample = &traj.samples[t];
-                let (a, log_pi) = match (&sample.pre_tanh, self.pre_tanh()) {
-                    (Some((u, log_pi_u)), true) => (u, log_pi_u),
-                    _ => (&sample.action, &sample.log_prob),
-                };
+                let (a, log_pi) = self.scored(&traj.samples[t]);
                 let log_q = q.log_prob(&f(&traj.states[t])?, &f(&traj.states[t + 1])?, a)?;
                 Ok(empowerment(&log_q, log_pi)?)
             })
@@ -212,7 +228,7 @@ impl ActorCritic {
     /// a_t) stacked and detached (rows of `prev_actions[t]` are the actions that led to
     /// frame t), with rows taking the swapped blocks of `partner` (one per sequence, the
     /// same at every step).
-    fn inverse_data(&self, rssm: &Rssm, posterior: &Rollout, prev_actions: &[Tensor], partner: Option<&[u32]>) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    fn real_inverse_data(&self, rssm: &Rssm, posterior: &Rollout, prev_actions: &[Tensor], partner: Option<&[u32]>) -> Result<Option<(Tensor, Tensor, Tensor)>> {
         let Some((_, blocks)) = &self.inverse else { return Ok(None) };
         let t_len = posterior.states.len();
         if t_len < 2 {
@@ -309,7 +325,10 @@ impl ActorCritic {
             (score * &w)?.mean_all()?.neg()?
         };
         let value_loss = (((predicted - ret.detach())?.sqr()? * &w)?.mean_all()? * 0.5)?;
-        let inverse_data = self.inverse_data(rssm, posterior, &prev_actions, seq_partner.as_deref())?;
+        let inverse_data = match self.cip.as_ref().map(|c| c.inverse_data) {
+            Some(InverseData::Imagined) => self.imagined_inverse_data(rssm, &traj)?,
+            _ => self.real_inverse_data(rssm, posterior, &prev_actions, seq_partner.as_deref())?,
+        };
 
         let (a, v) = (actor_loss.to_scalar::<f32>()?, value_loss.to_scalar::<f32>()?);
         m.insert("actor_loss".into(), a);

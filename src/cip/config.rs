@@ -28,6 +28,17 @@ pub enum EmpowermentSpace {
     PreTanh,
 }
 
+/// The transitions pixel mode's inverse model q(a | s, s') is fitted on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum InverseData {
+    /// Real posterior transitions of the batch, with the replayed actions (DESIGN 5.1).
+    Real,
+    /// The imagined rollout's own transitions, with the actor's sampled actions: the pairs
+    /// E_t is evaluated on, so q estimates the posterior of pi's action under the model.
+    Imagined,
+}
+
 /// How state mode estimates the empowerment H_w(pi(.|s)) - H_w(q(.|s, s')) of Eq. 8.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -108,6 +119,8 @@ pub struct CipConfig {
     pub inverse_input: InverseInput,
     pub inverse_hidden: Vec<usize>,
     pub inverse_lr: f64,
+    /// Pixel mode: what q is fitted on.
+    pub inverse_data: InverseData,
     /// Pixel mode: Adam steps of q per agent update, all on that update's real transitions.
     /// A CPU-scale run makes a few hundred updates; with one step each, q never learns to
     /// read a_t from (s_t, s_t+1), and E_t then only pulls pi toward the replay's actions.
@@ -135,6 +148,7 @@ impl Default for CipConfig {
             inverse_hidden: vec![256, 256],
             inverse_lr: 3e-4,
             inverse_updates: 1,
+            inverse_data: InverseData::Real,
             inverse_min_std: 1e-3,
         }
     }
