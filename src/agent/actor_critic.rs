@@ -250,8 +250,8 @@ impl ActorCritic {
         Ok(Some((Tensor::cat(&now, 0)?, Tensor::cat(&next, 0)?, actions)))
     }
 
-    /// `cip.inverse_updates` maximum-likelihood steps of q on real transitions; the first
-    /// step's loss goes to `m`.
+    /// `cip.inverse_updates` maximum-likelihood steps of q on `data` (real or imagined
+    /// transitions, `cip.inverse_data`); the first step's loss goes to `m`.
     fn fit_inverse(&mut self, data: &(Tensor, Tensor, Tensor), m: &mut BTreeMap<String, f32>) -> Result<()> {
         let (Some((q, _)), Some(opt), Some(cip)) = (&self.inverse, self.inverse_opt.as_mut(), &self.cip) else { return Ok(()) };
         let (s, s_next, a) = data;

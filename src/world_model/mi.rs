@@ -8,7 +8,7 @@
 //!   expectation.
 //! - [`club`], for the terms that are minimised: I(X; Y) <= E_p(x,y)[log q(y|x)] -
 //!   E_p(x)p(y)[log q(y|x)] (Cheng et al. 2020), the second expectation taken over y
-//!   shuffled within the batch ([`shuffled`]). For a conditional MI I(Y; X | C), C is part
+//!   shuffled within the batch. For a conditional MI I(Y; X | C), C is part
 //!   of q's input, and the negatives must come from p(y | c), not p(y): a shuffled y breaks
 //!   its tie to c as well, and the estimate then counts what C alone says about Y, which no
 //!   change to X can remove. So the negatives are drawn from a second conditional
@@ -21,7 +21,6 @@
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
-use rand::seq::SliceRandom;
 
 use crate::nn::{log_softmax, softplus, Act, Mlp};
 use crate::train::noise::Noise;
@@ -133,16 +132,12 @@ pub fn barber_agakov(q: &Conditional, x: &Tensor, y: &Tensor) -> Result<Tensor> 
 }
 
 /// CLUB upper bound: E[log q(y|x)] - E[log q(y_neg|x)], the negatives y_neg drawn
-/// independently of x given whatever x conditions on ([`shuffled`], [`Conditional::sample`]).
+/// independently of x given whatever x conditions on (y shuffled within the batch, or
+/// [`Conditional::sample`]).
 pub fn club(q: &Conditional, x: &Tensor, y: &Tensor, negatives: &Tensor) -> Result<Tensor> {
     let joint = q.log_prob(x, y)?.mean(0)?;
     let independent = q.log_prob(x, negatives)?.mean(0)?;
     joint - independent
-}
-
-/// The rows of y in the order of `perm`: negatives from the marginal p(y).
-pub fn shuffled(y: &Tensor, perm: &Tensor) -> Result<Tensor> {
-    y.index_select(perm, 0)
 }
 
 /// What the model minimises for a CLUB term: the estimate clamped at zero. A mutual
@@ -156,7 +151,7 @@ pub fn club_penalty(estimate: &Tensor) -> Result<Tensor> {
 
 /// The mean over column pairs of the squared correlation between x (N, P) and y (N, Q):
 /// a measure of linear dependence that needs no fitted q. About 1 / N for independent
-/// columns, 1 where every column of x is an affine function of every column of y.
+/// columns, 1 where every column of x is an affine function of each column of y.
 pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     let standardise = |v: &Tensor| -> Result<Tensor> {
         let centred = v.broadcast_sub(&v.mean_keepdim(0)?)?;
@@ -167,13 +162,6 @@ pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     (standardise(x)?.t()?.matmul(&standardise(y)?)? / n)?.sqr()?.mean_all()
 }
 
-/// A uniformly random permutation of 0..n as a u32 index tensor, from a seeded RNG.
-pub fn permutation(n: usize, rng: &mut impl rand::Rng, device: &candle_core::Device) -> Result<Tensor> {
-    let mut idx: Vec<u32> = (0..n as u32).collect();
-    idx.shuffle(rng);
-    Tensor::from_vec(idx, n, device)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -181,7 +169,20 @@ mod tests {
     use crate::train::params::Params;
     use candle_core::Device;
     use rand::SeedableRng;
+    use rand::seq::SliceRandom;
     use rand_distr::{Distribution, StandardNormal};
+
+    /// The rows of y in the order of `perm`: negatives from the marginal p(y).
+    fn shuffled(y: &Tensor, perm: &Tensor) -> Result<Tensor> {
+        y.index_select(perm, 0)
+    }
+
+    /// A uniformly random permutation of 0..n as a u32 index tensor, from a seeded RNG.
+    fn permutation(n: usize, rng: &mut impl rand::Rng, device: &candle_core::Device) -> Result<Tensor> {
+        let mut idx: Vec<u32> = (0..n as u32).collect();
+        idx.shuffle(rng);
+        Tensor::from_vec(idx, n, device)
+    }
 
     const RHO: f64 = 0.8;
     const DIM: usize = 2;
