@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use toml::{Table, Value};
 
 use crate::agent::config::{ActorCriticConfig, SacConfig};
-use crate::cip::config::{CausalConfig, CipConfig};
+use crate::cip::config::{CausalConfig, CipConfig, EmpowermentEstimate};
 use crate::env::{EnvOptions, OptionValue};
 use crate::error::{Error, Result};
 use crate::world_model::config::{WorldModelConfig, BLOCKS};
@@ -324,6 +324,9 @@ impl Config {
                 ));
             }
         }
+        if self.cip.empowerment_estimate == EmpowermentEstimate::Model && !is_state_agent(&self.agent) {
+            return Err(Error::config("cip.empowerment_estimate", "\"model\" is state mode's; pixel mode already imagines s_t+1 after the actor's action (use \"sampled\" or \"entropies\")"));
+        }
         let named = |(key, message)| Error::Config { key, message };
         self.world_model.validate().map_err(named)?;
         self.actor_critic.validate().map_err(named)?;
@@ -379,11 +382,13 @@ mod tests {
             (vec!["env.options.videos=/no/such/dir"], "env.options.videos"),
             (vec!["world_model.blocks.nr.deter=0"], "world_model.blocks.nr"),
             (vec!["agent=alphazero"], "agent"),
+            (vec!["cip.empowerment_estimate=model"], "cip.empowerment_estimate"),
         ] {
             let sets: Vec<&str> = sets;
             let e = key_of(load("", &sets));
             assert!(e.starts_with(key), "{sets:?}: {e}");
         }
+        load("agent = \"cip_sac\"", &["cip.empowerment_estimate=model"]).expect("state mode takes the forward model");
         let e = key_of(load("", &["train.batch=-3"]));
         assert!(e.starts_with("train.batch: must be >= 0"), "{e}");
         let e = key_of(load("", &["world_model.lambda_r=high"]));

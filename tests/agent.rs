@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Tensor};
 use ifactor_cip::agent::actor_critic::{ActorCritic, PixelAgent, REAL_ACTION_MARGIN};
 use ifactor_cip::agent::config::ActorCriticConfig;
 use ifactor_cip::cip::augment::{swap_blocks, SWAPPED};
-use ifactor_cip::cip::config::{CipConfig, EmpowermentSpace, InverseData};
+use ifactor_cip::cip::config::{CipConfig, EmpowermentEstimate, EmpowermentSpace, InverseData};
 use ifactor_cip::encoder::pixel::PixelConfig;
 use ifactor_cip::env::ActionSpace;
 use ifactor_cip::train::noise::Noise;
@@ -156,6 +156,32 @@ fn more_inverse_steps_per_update_fit_q_faster() {
     };
     let (one, five) = (fitted(1), fitted(5));
     assert!(five < one - 0.3, "inverse loss after 20 updates: {one} with 1 step each, {five} with 5");
+}
+
+#[test]
+fn the_entropies_estimate_is_its_own_and_reaches_the_actor() {
+    // E_t = H(pi) - H(q(. | s_t, s_t+1)) (Eq. 8's first line) for both kinds of actor: it
+    // differs from log q - log pi on the same rollout (same noise), the update is finite,
+    // and with a large alpha it moves the actor away from alpha = 0's step.
+    for discrete in [true, false] {
+        let model = small_model(PixelAgent::Cip, discrete);
+        let (rollout, acts) = posterior(&model, discrete, &mut Noise::new(4));
+        let after = |alpha: f64, estimate: EmpowermentEstimate| {
+            let mut ac = small_agent(PixelAgent::Cip, &model, discrete, CipConfig { alpha, empowerment_estimate: estimate, ..CipConfig::default() });
+            let m = ac.update(&model, &rollout, &acts, &mut Noise::new(6)).unwrap();
+            assert!(m.values().all(|v| v.is_finite()), "discrete={discrete} {estimate:?}: {m:?}");
+            (m["empowerment"], flat(&ac.actor_params))
+        };
+        let gap = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        let (sampled, plain, entropies) = (after(5.0, EmpowermentEstimate::Sampled), after(0.0, EmpowermentEstimate::Entropies), after(5.0, EmpowermentEstimate::Entropies));
+        assert!((sampled.0 - entropies.0).abs() > 1e-3, "discrete={discrete}: E {} and {}", sampled.0, entropies.0);
+        assert_eq!(plain.0, entropies.0, "alpha does not change E itself");
+        assert!(gap(&entropies.1, &plain.1) > 1e-4, "discrete={discrete}: E did not reach the actor");
+        if discrete {
+            // Both entropies of a two-way categorical lie in [0, ln 2].
+            assert!(entropies.0.abs() <= 2f32.ln() + 1e-5, "{}", entropies.0);
+        }
+    }
 }
 
 #[test]

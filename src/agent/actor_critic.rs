@@ -7,8 +7,8 @@
 //!    (counterfactual augmentation, Eq. 5).
 //! 2. Roll out H steps under the priors of all four blocks, actions from the actor.
 //!    Rewards and continuation come from the heads on s^r of the next state; for `cip` the
-//!    reward is r_t + alpha E_t with E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t)
-//!    (Eq. 8-9).
+//!    reward is r_t + alpha E_t with E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t),
+//!    or H(pi(. | s_t)) - H(q(. | s_t, s_t+1)) (Eq. 8-9, `cip.empowerment_estimate`).
 //! 3. lambda-returns bootstrap from the slow value target; each step is weighted by the
 //!    predicted chance that the episode is still running.
 //! 4. The actor maximises the returns: by backpropagation through the dynamics
@@ -28,8 +28,8 @@ use super::policy::{atanh, Actor, Sample};
 use super::returns::lambda_returns;
 use super::value::Value;
 use crate::cip::augment::{counterfactual, partners, swap_blocks, SWAPPED};
-use crate::cip::config::{CipConfig, EmpowermentSpace, InverseData, InverseInput};
-use crate::cip::empowerment::{empowered_reward, empowerment, InverseDynamics};
+use crate::cip::config::{CipConfig, EmpowermentEstimate, EmpowermentSpace, InverseData, InverseInput};
+use crate::cip::empowerment::{empowered_reward, empowerment, entropy_empowerment, InverseDynamics};
 use crate::env::ActionSpace;
 use crate::error::Result;
 use crate::train::noise::Noise;
@@ -209,16 +209,29 @@ impl ActorCritic {
         Ok(Some((Tensor::cat(&now, 0)?, Tensor::cat(&next, 0)?, Tensor::cat(&actions, 0)?)))
     }
 
-    /// E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along an imagined rollout (Eq. 8),
-    /// in the space of `cip.empowerment_space`.
+    /// E_t along an imagined rollout (Eq. 8), in the space of `cip.empowerment_space`:
+    /// log q(a_t | s_t, s_t+1) - log pi(a_t | s_t), or with `cip.empowerment_estimate =
+    /// "entropies"` H(pi(. | s_t)) - H(q(. | s_t, s_t+1)). H(pi) is a categorical actor's
+    /// exact entropy, and a tanh-Normal's one-sample estimate -log pi(a_t), whose
+    /// reparameterised gradient is the entropy's.
     fn empowerment(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<Vec<Tensor>>> {
-        let Some((q, blocks)) = &self.inverse else { return Ok(None) };
+        let (Some((q, blocks)), Some(cip)) = (&self.inverse, &self.cip) else { return Ok(None) };
         let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature(s, blocks)?.expect("ar is always on")) };
         (0..traj.samples.len())
             .map(|t| {
-                let (a, log_pi) = self.scored(&traj.samples[t]);
-                let log_q = q.log_prob(&f(&traj.states[t])?, &f(&traj.states[t + 1])?, a)?;
-                Ok(empowerment(&log_q, log_pi)?)
+                let sample = &traj.samples[t];
+                let (a, log_pi) = self.scored(sample);
+                let (s, s_next) = (f(&traj.states[t])?, f(&traj.states[t + 1])?);
+                Ok(match cip.empowerment_estimate {
+                    EmpowermentEstimate::Entropies => {
+                        let policy_entropy = match &sample.entropy {
+                            Some(h) => h.clone(),
+                            None => log_pi.neg()?,
+                        };
+                        entropy_empowerment(&policy_entropy, &q.entropy(&s, &s_next)?)?
+                    }
+                    _ => empowerment(&q.log_prob(&s, &s_next, a)?, log_pi)?,
+                })
             })
             .collect::<Result<Vec<_>>>()
             .map(Some)

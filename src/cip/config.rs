@@ -39,7 +39,8 @@ pub enum InverseData {
     Imagined,
 }
 
-/// How state mode estimates the empowerment H_w(pi(.|s)) - H_w(q(.|s, s')) of Eq. 8.
+/// How the empowerment H_w(pi(.|s)) - H_w(q(.|s, s')) of Eq. 8 is estimated. Pixel mode
+/// takes `sampled` and `entropies`, with s' imagined after the actor's own action and w = 1.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EmpowermentEstimate {
@@ -48,9 +49,11 @@ pub enum EmpowermentEstimate {
     /// -KL(pi || q): it pulls the policy toward the inverse model's guess of the replayed
     /// action.
     Sampled,
-    /// Eq. 8 as written: each entropy on its own. H_w(pi(.|s)) is SAC's weighted entropy in
-    /// the actor and the critic target; -H_w(q(.|s, s')), which the actor cannot change,
-    /// joins the transition's reward as in Eq. 9 (r + alpha E).
+    /// Eq. 8 as written: each entropy on its own. State mode: H_w(pi(.|s)) is SAC's
+    /// weighted entropy in the actor and the critic target; -H_w(q(.|s, s')), which the
+    /// actor cannot change, joins the transition's reward as in Eq. 9 (r + alpha E). Pixel
+    /// mode: E_t = H(pi(.|s_t)) - H(q(.|s_t, s_t+1)) joins the imagined reward, and reaches
+    /// the actor through s_t+1 as well.
     Entropies,
     /// Eq. 8's expectation under pi_c(a | s) P(s' | s, a): a ~ pi(.|s), and s' from a
     /// learned forward model after that a ([`crate::cip::empowerment::ForwardDynamics`]),
@@ -105,8 +108,7 @@ pub struct CipConfig {
     /// actor as an entropy bonus. `false`: E's gradient reaches the actor through the
     /// dynamics, as the task reward's does.
     pub detach_empowerment: bool,
-    /// State mode: how E is estimated (pixel mode imagines s' from the sampled action, and
-    /// uses log q - log pi).
+    /// How E is estimated.
     pub empowerment_estimate: EmpowermentEstimate,
     /// State mode: how q(a | s, s') is trained.
     pub inverse_objective: InverseObjective,

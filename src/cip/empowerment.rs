@@ -17,6 +17,14 @@ pub fn empowerment(log_q: &Tensor, log_pi: &Tensor) -> Result<Tensor> {
     log_q - log_pi
 }
 
+/// E_t = H(pi(. | s_t)) - H(q(. | s_t, s_t+1)): the first line of CIP Eq. 8, each entropy
+/// on its own. Unlike [`empowerment`] it does not score pi's action under q, so a q that
+/// cannot yet read a_t from (s_t, s_t+1) leaves a near-constant -H(q) rather than a pull
+/// toward q's guess.
+pub fn entropy_empowerment(policy_entropy: &Tensor, inverse_entropy: &Tensor) -> Result<Tensor> {
+    policy_entropy - inverse_entropy
+}
+
 /// sum_i w_i (log q(a_i | s, s') - log pi(a_i | s)): Eq. 8 with the per-dimension causal
 /// weights of Eq. 6-7, from per-dimension log-probabilities (..., A) and weights (A,).
 pub fn weighted_empowerment(log_q: &Tensor, log_pi: &Tensor, weights: &Tensor) -> Result<Tensor> {
@@ -52,6 +60,11 @@ impl InverseDynamics {
     /// The entropy of q(. | s, s') per action dimension (N, A).
     pub fn entropy_dims(&self, s: &Tensor, s_next: &Tensor) -> Result<Tensor> {
         self.q.entropy_dims(&Tensor::cat(&[s, s_next], D::Minus1)?)
+    }
+
+    /// The entropy of q(. | s, s') per row, summed over the action's dimensions.
+    pub fn entropy(&self, s: &Tensor, s_next: &Tensor) -> Result<Tensor> {
+        self.entropy_dims(s, s_next)?.sum(D::Minus1)
     }
 
     /// The maximum-likelihood loss on (detached) real transitions.
