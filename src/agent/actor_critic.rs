@@ -230,7 +230,8 @@ impl ActorCritic {
                         };
                         entropy_empowerment(&policy_entropy, &q.entropy(&s, &s_next)?)?
                     }
-                    _ => empowerment(&q.log_prob(&s, &s_next, a)?, log_pi)?,
+                    // `model` is state mode's; the config refuses it for pixel agents.
+                    EmpowermentEstimate::Sampled | EmpowermentEstimate::Model => empowerment(&q.log_prob(&s, &s_next, a)?, log_pi)?,
                 })
             })
             .collect::<Result<Vec<_>>>()
