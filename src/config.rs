@@ -355,8 +355,9 @@ mod tests {
 
     #[test]
     fn sets_are_typed_and_nested() {
-        let cfg = load("[train]\nbatch = 4", &["train.length=8", "world_model.lambda_a=0.5", "env.options.distractor=video", "world_model.head_hidden=[16, 16]"]).unwrap();
+        let cfg = load("[train]\nbatch = 4", &["train.length=8", "world_model.lambda_a=0.5", "env.options.distractor=video", "world_model.head_hidden=[16, 16]", "world_model.kl.nn.dynamics_scale=4"]).unwrap();
         assert_eq!((cfg.train.batch, cfg.train.length), (4, 8));
+        assert_eq!((cfg.world_model.kl.nn.dynamics_scale, cfg.world_model.kl.ar.dynamics_scale), (4.0, 1.0));
         assert_eq!(cfg.world_model.lambda_a, 0.5);
         assert_eq!(cfg.world_model.head_hidden, vec![16, 16]);
         assert_eq!(cfg.env_options().unwrap()["distractor"], OptionValue::Str("video".into()));
@@ -381,6 +382,7 @@ mod tests {
             (vec!["env.task=dmc_pixels/cheetah"], "env.task"),
             (vec!["env.options.videos=/no/such/dir"], "env.options.videos"),
             (vec!["world_model.blocks.nr.deter=0"], "world_model.blocks.nr"),
+            (vec!["world_model.kl.nn.dynamics_scale=-1"], "world_model.kl.nn"),
             (vec!["agent=alphazero"], "agent"),
             (vec!["cip.empowerment_estimate=model"], "cip.empowerment_estimate"),
         ] {

@@ -25,6 +25,8 @@ fn small_config() -> WorldModelConfig {
     cfg.vis_frames = 4;
     cfg.lr = 2e-3;
     cfg.lambda_nn_sr = 0.1;
+    cfg.lambda_nn_read = 0.1;
+    cfg.kl.nn.dynamics_scale = 2.0;
     cfg
 }
 
@@ -69,7 +71,7 @@ fn every_parameter_gets_a_finite_nonzero_gradient() {
     let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
     let replay = dataset(0);
     let (total, est, metrics, _) = learner.model.loss(&batch(&replay, 1), &learner.estimators, &mut Noise::new(0)).unwrap();
-    for key in ["recon", "reward", "cont", "kl_ar", "kl_nr", "kl_an", "kl_nn", "mi_action_ctrl", "mi_action_unctrl", "mi_reward_rel", "mi_reward_irr", "corr_nn_sr", "vis_recon"] {
+    for key in ["recon", "reward", "cont", "kl_ar", "kl_nr", "kl_an", "kl_nn", "mi_action_ctrl", "mi_action_unctrl", "mi_reward_rel", "mi_reward_irr", "corr_nn_sr", "nn_read_sr", "vis_recon"] {
         assert!(metrics.get(key).is_some_and(|v| v.is_finite()), "{key} missing or not finite: {metrics:?}");
     }
     for (loss, params) in [(&total, &learner.params), (&est, &learner.estimator_params)] {

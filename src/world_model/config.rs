@@ -52,6 +52,15 @@ impl BlockSize {
 pub struct KlWeight {
     pub beta: f64,
     pub free_nats: f64,
+    /// A further factor on this block's dynamics term KL(sg(q) || p) alone (1: none), as
+    /// DreamerV3 weighs its dynamics and representation terms apart: a cheap block (small
+    /// beta) can then keep its content and still learn a prior that predicts it.
+    #[serde(default = "one")]
+    pub dynamics_scale: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -83,6 +92,11 @@ pub struct WorldModelConfig {
     /// MI terms cannot see a redundant copy of s^r in nn (given s_t-1 and s^r_t it tells
     /// nothing more about a or r); this term prices a linear one.
     pub lambda_nn_sr: f64,
+    /// Weight of the share of s^r's posterior features that a linear read of nn's explains
+    /// (0 turns it off; not in DESIGN 3.4). The read is fitted across batches by the
+    /// estimators' optimiser, so it finds a copy of s^r that lies along a few of nn's
+    /// directions, which `lambda_nn_sr`'s mean over all column pairs dilutes.
+    pub lambda_nn_read: f64,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
@@ -104,7 +118,7 @@ pub struct WorldModelConfig {
 impl Default for WorldModelConfig {
     fn default() -> Self {
         let b = |deter, stoch| BlockSize { deter, stoch };
-        let k = |beta, free_nats| KlWeight { beta, free_nats };
+        let k = |beta, free_nats| KlWeight { beta, free_nats, dynamics_scale: 1.0 };
         WorldModelConfig {
             blocks: PerBlock { ar: b(120, 20), nr: b(60, 10), an: b(60, 10), nn: b(120, 20) },
             kl: PerBlock { ar: k(1.0, 3.0), nr: k(0.25, 0.0), an: k(0.25, 0.0), nn: k(0.25, 0.0) },
@@ -116,6 +130,7 @@ impl Default for WorldModelConfig {
             lambda_a: 0.1,
             lambda_r: 0.1,
             lambda_nn_sr: 0.0,
+            lambda_nn_read: 0.0,
             min_std: 0.1,
             continuation: false,
             cont_scale: 1.0,
@@ -153,13 +168,19 @@ impl WorldModelConfig {
         if !(0.0..=1.0).contains(&self.kl_balance) {
             return Err(("world_model.kl_balance".into(), format!("must be in [0, 1], got {}", self.kl_balance)));
         }
+        for (i, name) in BLOCKS.iter().enumerate() {
+            let w = self.kl.get(i);
+            if w.beta < 0.0 || w.free_nats < 0.0 || w.dynamics_scale < 0.0 {
+                return Err((format!("world_model.kl.{name}"), format!("beta, free_nats and dynamics_scale must be >= 0, got {w:?}")));
+            }
+        }
         if self.min_std <= 0.0 {
             return Err(("world_model.min_std".into(), "must be positive".into()));
         }
         if self.estimator_min_std <= 0.0 {
             return Err(("world_model.estimator_min_std".into(), "must be positive".into()));
         }
-        for (key, v) in [("lambda_a", self.lambda_a), ("lambda_r", self.lambda_r), ("lambda_nn_sr", self.lambda_nn_sr)] {
+        for (key, v) in [("lambda_a", self.lambda_a), ("lambda_r", self.lambda_r), ("lambda_nn_sr", self.lambda_nn_sr), ("lambda_nn_read", self.lambda_nn_read)] {
             if v < 0.0 {
                 return Err((format!("world_model.{key}"), format!("must be >= 0, got {v}")));
             }

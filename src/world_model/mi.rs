@@ -149,17 +149,37 @@ pub fn club_penalty(estimate: &Tensor) -> Result<Tensor> {
     estimate.relu()
 }
 
+/// Each column of v centred and scaled to unit variance over the rows.
+fn standardised(v: &Tensor) -> Result<Tensor> {
+    let centred = v.broadcast_sub(&v.mean_keepdim(0)?)?;
+    let std = (centred.sqr()?.mean_keepdim(0)? + 1e-6)?.sqrt()?;
+    centred.broadcast_div(&std)
+}
+
 /// The mean over column pairs of the squared correlation between x (N, P) and y (N, Q):
 /// a measure of linear dependence that needs no fitted q. About 1 / N for independent
 /// columns, 1 where every column of x is an affine function of each column of y.
 pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let standardise = |v: &Tensor| -> Result<Tensor> {
-        let centred = v.broadcast_sub(&v.mean_keepdim(0)?)?;
-        let std = (centred.sqr()?.mean_keepdim(0)? + 1e-6)?.sqrt()?;
-        centred.broadcast_div(&std)
-    };
     let n = x.dim(0)? as f64;
-    (standardise(x)?.t()?.matmul(&standardise(y)?)? / n)?.sqr()?.mean_all()
+    (standardised(x)?.t()?.matmul(&standardised(y)?)? / n)?.sqr()?.mean_all()
+}
+
+/// The least-squares loss that fits a linear read of y (N, Q) from x (N, P), with x and y
+/// detached: `read` is a one-layer [`Mlp`] fitted across batches by its own optimiser.
+pub fn linear_read_fit(read: &Mlp, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    (read.forward(&x.detach())? - y.detach())?.sqr()?.sum(D::Minus1)?.mean(0)
+}
+
+/// How much of y a fitted linear read of x explains on this batch: the mean over y's
+/// columns of corr(x w_j + b_j, y_j)^2, the read's weights held fixed so that the gradient
+/// reaches x alone. Unlike [`squared_cross_correlation`], which averages over every pair of
+/// columns, this looks along the directions of x that carry y, however few; it is the
+/// population R^2 of each column where the read is the least-squares one, and about 1 / N
+/// for independent x and y.
+pub fn linear_read_r2(read: &Mlp, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let n = x.dim(0)? as f64;
+    let corr = ((standardised(&read.frozen().forward(x)?)? * standardised(y)?)?.sum(0)? / n)?;
+    corr.sqr()?.mean_all()
 }
 
 #[cfg(test)]
@@ -198,6 +218,39 @@ mod tests {
         }
         let t = |v| Tensor::from_vec(v, (n, DIM), &Device::Cpu).unwrap();
         (t(x), t(y))
+    }
+
+    /// x (n, 4) standard normal and y (n, 2): y_0 = x_0 + x_1 + x_2 + x_3 + noise of std
+    /// sigma (R^2 = 4 / (4 + sigma^2)), y_1 independent of x.
+    fn linear_pair(n: usize, sigma: f32, rng: &mut impl rand::Rng) -> (Tensor, Tensor) {
+        let draw = |rng: &mut _| -> f32 { StandardNormal.sample(rng) };
+        let x: Vec<f32> = (0..n * 4).map(|_| draw(rng)).collect();
+        let y: Vec<f32> = (0..n).flat_map(|i| [x[4 * i..4 * i + 4].iter().sum::<f32>() + sigma * draw(rng), draw(rng)]).collect();
+        (Tensor::from_vec(x, (n, 4), &Device::Cpu).unwrap(), Tensor::from_vec(y, (n, 2), &Device::Cpu).unwrap())
+    }
+
+    #[test]
+    fn a_fitted_linear_read_finds_what_pairwise_correlations_dilute() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let params = Params::new(4);
+        let read = Mlp::new(params.builder(&Device::Cpu), 4, &[], 2, Act::Elu).unwrap();
+        let mut opt = Adam::new(params.vars(), AdamConfig { lr: 1e-2, ..Default::default() }).unwrap();
+        for _ in 0..1500 {
+            let (x, y) = linear_pair(256, 1.0, &mut rng);
+            opt.step(&linear_read_fit(&read, &x, &y).unwrap().backward().unwrap()).unwrap();
+        }
+        let (x, y) = linear_pair(4096, 1.0, &mut rng);
+        // Column 0 has R^2 = 4 / 5, column 1 has 0: the mean is 0.4.
+        let r2 = linear_read_r2(&read, &x, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((r2 - 0.4).abs() < 0.02, "{r2}");
+        // Each pair (x_i, y_0) has correlation^2 1/5 and the rest 0: a mean of 0.1.
+        let pairwise = squared_cross_correlation(&x, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((pairwise - 0.1).abs() < 0.02, "{pairwise}");
+        // The gradient reaches x and leaves the read's weights alone.
+        let xv = candle_core::Var::from_tensor(&x).unwrap();
+        let g = linear_read_r2(&read, xv.as_tensor(), &y).unwrap().backward().unwrap();
+        assert!(g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        assert!(params.vars().iter().all(|(_, v)| g.get(v).is_none()));
     }
 
     #[test]

@@ -1,9 +1,10 @@
 //! The world model's networks and its loss (DESIGN 3.3, 3.4).
 //!
-//! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)
+//! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)   (balanced, below)
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
 //!   + lambda_nn_sr corr^2(nn; s^r)            (off by default; not in DESIGN 3.4),
+//!   + lambda_nn_read R^2(s^r | linear read of nn)   (the same),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
 //! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]); corr^2 is the mean
@@ -18,7 +19,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, Target};
+use super::mi::{barber_agakov, club, club_penalty, fit_loss, linear_read_fit, linear_read_r2, squared_cross_correlation, Conditional, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -44,6 +45,8 @@ pub struct Estimators {
     action_given_state: Option<Conditional>,
     /// q(r_t | s^r_t), for the negatives of CLUB(r_t; z_an, z_nn | s^r_t).
     reward_given_sr: Option<Conditional>,
+    /// The linear read of s^r's posterior features from nn's (with `lambda_nn_read`).
+    nn_read: Option<Mlp>,
 }
 
 pub struct WorldModel {
@@ -99,6 +102,7 @@ impl WorldModel {
             reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
+            nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(Mlp::new(vb.pp("nn_read"), r.feature_dim(&[NN]), &[], sr, Act::Elu)?) } else { None },
         })
     }
 
@@ -185,7 +189,7 @@ impl WorldModel {
         for (j, &blk) in self.rssm.active.iter().enumerate() {
             let w = self.cfg.kl.get(blk);
             let (posts, priors): (Vec<&Dist>, Vec<&Dist>) = rollout.posteriors.iter().zip(&rollout.priors).map(|(q, p)| (&q[j], &p[j])).unzip();
-            let (kl, balanced) = Dist::balanced_kl(&posts, &priors, self.cfg.kl_balance, w.free_nats)?;
+            let (kl, balanced) = Dist::balanced_kl(&posts, &priors, self.cfg.kl_balance, w.dynamics_scale, w.free_nats)?;
             m.insert(format!("kl_{}", BLOCKS[blk]), kl.to_scalar()?);
             total = (total + (balanced * w.beta)?)?;
         }
@@ -239,6 +243,12 @@ impl WorldModel {
                 m.insert("corr_nn_sr".into(), value.to_scalar()?);
                 if self.cfg.lambda_nn_sr > 0.0 {
                     total = (total + (value * self.cfg.lambda_nn_sr)?)?;
+                }
+                if let Some(read) = &est.nn_read {
+                    est_loss = (est_loss + linear_read_fit(read, &nn, &sr)?)?;
+                    let value = linear_read_r2(read, &nn, &sr)?;
+                    m.insert("nn_read_sr".into(), value.to_scalar()?);
+                    total = (total + (value * self.cfg.lambda_nn_read)?)?;
                 }
             }
             m.insert("estimator_fit".into(), est_loss.to_scalar()?);

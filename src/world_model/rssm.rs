@@ -54,15 +54,15 @@ impl Dist {
     }
 
     /// The KL loss of a block over steps t, balanced (DreamerV2 Eq. 2) and with free nats
-    /// per sample: `a mean max(KL(sg(q_t) || p_t), f) + (1 - a) mean max(KL(q_t || sg(p_t)), f)`.
-    /// Returns (mean KL, the loss).
-    pub fn balanced_kl(posteriors: &[&Dist], priors: &[&Dist], a: f64, free_nats: f64) -> Result<(Tensor, Tensor)> {
+    /// per sample: `a d mean max(KL(sg(q_t) || p_t), f) + (1 - a) mean max(KL(q_t || sg(p_t)), f)`,
+    /// d the block's dynamics scale (1 in DreamerV2). Returns (mean KL, the loss).
+    pub fn balanced_kl(posteriors: &[&Dist], priors: &[&Dist], a: f64, dynamics_scale: f64, free_nats: f64) -> Result<(Tensor, Tensor)> {
         let per_step = |f: &dyn Fn(&Dist, &Dist) -> Result<Tensor>| -> Result<Tensor> {
             Tensor::stack(&posteriors.iter().zip(priors).map(|(q, p)| f(q, p)).collect::<Result<Vec<_>>>()?, 0)
         };
         let dynamics = per_step(&|q, p| q.detach().kl(p))?;
         let representation = per_step(&|q, p| q.kl(&p.detach()))?;
-        let loss = ((dynamics.maximum(free_nats)?.mean_all()? * a)? + (representation.maximum(free_nats)?.mean_all()? * (1.0 - a))?)?;
+        let loss = ((dynamics.maximum(free_nats)?.mean_all()? * (a * dynamics_scale))? + (representation.maximum(free_nats)?.mean_all()? * (1.0 - a))?)?;
         Ok((dynamics.mean_all()?.detach(), loss))
     }
 
@@ -282,15 +282,19 @@ mod tests {
         let plain = q.kl(&p).unwrap().sum_all().unwrap();
         let g = plain.backward().unwrap();
         let (gq, gp) = (grad(&g, &qm), grad(&g, &pm));
-        let (kl, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, 0.0).unwrap();
-        assert!((kl.to_scalar::<f32>().unwrap() - plain.to_scalar::<f32>().unwrap()).abs() < 1e-6);
-        let g = loss.backward().unwrap();
-        let (bq, bp) = (grad(&g, &qm), grad(&g, &pm));
-        for i in 0..2 {
-            assert!((bq[i] - 0.2 * gq[i]).abs() < 1e-6 && (bp[i] - 0.8 * gp[i]).abs() < 1e-6, "{bq:?} {bp:?} {gq:?} {gp:?}");
+        // The dynamics scale multiplies the prior's share alone.
+        for scale in [1.0, 4.0] {
+            let (kl, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, scale, 0.0).unwrap();
+            assert!((kl.to_scalar::<f32>().unwrap() - plain.to_scalar::<f32>().unwrap()).abs() < 1e-6);
+            let g = loss.backward().unwrap();
+            let (bq, bp) = (grad(&g, &qm), grad(&g, &pm));
+            for i in 0..2 {
+                let prior_share = 0.8 * scale as f32;
+                assert!((bq[i] - 0.2 * gq[i]).abs() < 1e-6 && (bp[i] - prior_share * gp[i]).abs() < 1e-5, "{bq:?} {bp:?} {gq:?} {gp:?}");
+            }
         }
         // Free nats above the KL stop every gradient.
-        let (_, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, 10.0).unwrap();
+        let (_, loss) = Dist::balanced_kl(&[&q], &[&p], 0.8, 1.0, 10.0).unwrap();
         assert!(loss.backward().unwrap().get(&qm).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0));
     }
 
