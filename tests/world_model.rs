@@ -76,7 +76,8 @@ fn every_parameter_gets_a_finite_nonzero_gradient() {
     }
     for (loss, params) in [(&total, &learner.params), (&est, &learner.estimator_params)] {
         let grads = loss.backward().unwrap();
-        for (name, var) in params.vars() {
+        // The nn read's running moments are state, not parameters: it is solved, not fitted.
+        for (name, var) in params.vars().into_iter().filter(|(name, _)| !name.contains("nn_read")) {
             let g = grads.get(&var).unwrap_or_else(|| panic!("{name} gets no gradient"));
             let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
             assert!(norm.is_finite() && norm > 0.0, "{name}: gradient norm {norm}");

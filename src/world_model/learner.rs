@@ -67,6 +67,9 @@ impl WorldModelLearner {
         if self.estimator_opt.vars().next().is_some() {
             self.estimator_opt.step(&estimator_loss.backward()?)?;
         }
+        if let (Some(read), Some((nn, sr))) = (&self.estimators.nn_read, self.model.nn_and_sr_features(&rollout)?) {
+            read.observe(&nn, &sr)?;
+        }
         Ok((metrics, rollout))
     }
 }

@@ -19,7 +19,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, club_penalty, fit_loss, linear_read_fit, linear_read_r2, squared_cross_correlation, Conditional, Target};
+use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -30,6 +30,8 @@ use crate::train::replay::Batch;
 const CONTROLLABLE: &[usize] = &[AR, AN];
 const UNCONTROLLABLE: &[usize] = &[NR, NN];
 const REWARD_IRRELEVANT: &[usize] = &[AN, NN];
+/// Per-update decay of the nn read's averages: about 100 batches, or 4 bursts of updates.
+const NN_READ_DECAY: f64 = 0.99;
 
 /// Losses and estimates of one update, each term on its own.
 pub type Metrics = BTreeMap<String, f32>;
@@ -45,8 +47,8 @@ pub struct Estimators {
     action_given_state: Option<Conditional>,
     /// q(r_t | s^r_t), for the negatives of CLUB(r_t; z_an, z_nn | s^r_t).
     reward_given_sr: Option<Conditional>,
-    /// The linear read of s^r's posterior features from nn's (with `lambda_nn_read`).
-    nn_read: Option<Mlp>,
+    /// The ridge read of s^r's posterior features from nn's (with `lambda_nn_read`).
+    pub nn_read: Option<LinearRead>,
 }
 
 pub struct WorldModel {
@@ -102,7 +104,7 @@ impl WorldModel {
             reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
-            nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(Mlp::new(vb.pp("nn_read"), r.feature_dim(&[NN]), &[], sr, Act::Elu)?) } else { None },
+            nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, NN_READ_DECAY)?) } else { None },
         })
     }
 
@@ -137,6 +139,19 @@ impl WorldModel {
         }
         let per_step = states.iter().zip(posteriors).map(|(s, q)| Tensor::cat(&slots.iter().flat_map(|&j| [&s.h[j], &q[j].mean]).collect::<Vec<_>>(), D::Minus1)).collect::<Result<Vec<_>>>()?;
         Tensor::cat(&per_step, 0).map(Some)
+    }
+
+    /// The posterior features [h, mean z] of nn and of s^r over steps t >= 1 of a rollout,
+    /// s^r detached (only nn is pushed to drop what it shares with s^r); None if nn is off
+    /// or the rollout has one step.
+    pub fn nn_and_sr_features(&self, rollout: &Rollout) -> Result<Option<(Tensor, Tensor)>> {
+        if rollout.states.len() < 2 {
+            return Ok(None);
+        }
+        let (later, posteriors) = (&rollout.states[1..], &rollout.posteriors[1..]);
+        let Some(nn) = self.posterior_features(later, posteriors, &[NN])? else { return Ok(None) };
+        let sr = self.posterior_features(later, posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
+        Ok(Some((nn, sr)))
     }
 
     /// Filter frames (B, T, H, W, C) and the actions that led to them (B, T, A): the
@@ -234,19 +249,15 @@ impl WorldModel {
                 };
                 total = (total + (signed * lambda)?)?;
             }
-            // Logged whenever nn is on; priced only with lambda_nn_sr > 0. s^r detached: only
-            // nn is pushed to drop what it shares with s^r.
-            let later_posteriors = &rollout.posteriors[1..];
-            if let Some(nn) = self.posterior_features(later, later_posteriors, &[NN])? {
-                let sr = self.posterior_features(later, later_posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
+            // Logged whenever nn is on; priced only with lambda_nn_sr > 0.
+            if let Some((nn, sr)) = self.nn_and_sr_features(&rollout)? {
                 let value = squared_cross_correlation(&nn, &sr)?;
                 m.insert("corr_nn_sr".into(), value.to_scalar()?);
                 if self.cfg.lambda_nn_sr > 0.0 {
                     total = (total + (value * self.cfg.lambda_nn_sr)?)?;
                 }
                 if let Some(read) = &est.nn_read {
-                    est_loss = (est_loss + linear_read_fit(read, &nn, &sr)?)?;
-                    let value = linear_read_r2(read, &nn, &sr)?;
+                    let value = read.r2(&nn, &sr)?;
                     m.insert("nn_read_sr".into(), value.to_scalar()?);
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;
                 }
