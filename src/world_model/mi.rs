@@ -183,6 +183,8 @@ pub struct LinearRead {
 impl LinearRead {
     /// Ridge penalty, relative to the mean variance of x's columns.
     const RIDGE: f64 = 1e-3;
+    /// How many of y's columns the penalty averages over: those the read explains best.
+    pub const TOP: usize = 8;
 
     pub fn new(vb: VarBuilder, p: usize, q: usize, decay: f64) -> Result<Self> {
         let zeros = |shape: (usize, usize), name: &str| vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0));
@@ -210,16 +212,21 @@ impl LinearRead {
         self.weight.slice_set(&Tensor::from_vec(w, (p, q), x.device())?, 0, 0)
     }
 
-    /// How much of y the read explains on this batch: the mean over y's columns of
-    /// corr(x w_j, y_j)^2, the read held fixed so that the gradient reaches x alone. Unlike
-    /// [`squared_cross_correlation`], which averages over every pair of columns, this looks
-    /// along the directions of x that carry y, however few: it is each column's R^2 where
-    /// the read is the least-squares one, about 1 / N for independent x and y, and 0 before
-    /// the first [`LinearRead::observe`].
+    /// How much of y the read explains on this batch: corr(x w_j, y_j)^2 for each column j of
+    /// y, the read held fixed so that the gradient reaches x alone, averaged over the
+    /// [`LinearRead::TOP`] columns it reads best. A copy of a few state variables shows in a
+    /// few of y's columns, and a mean over all of them would dilute it, as
+    /// [`squared_cross_correlation`]'s mean over every pair of columns does. Each term is the
+    /// column's R^2 where the read is the least-squares one, about 1 / N for independent x
+    /// and y, and 0 before the first [`LinearRead::observe`].
     pub fn r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)? as f64;
-        let corr = ((standardised(&x.matmul(&self.weight)?)? * standardised(y)?)?.sum(0)? / n)?;
-        corr.sqr()?.mean_all()
+        let per_column = ((standardised(&x.matmul(&self.weight)?)? * standardised(y)?)?.sum(0)? / n)?.sqr()?;
+        let values = per_column.to_vec1::<f32>()?;
+        let mut order: Vec<u32> = (0..values.len() as u32).collect();
+        order.sort_by(|&a, &b| values[b as usize].total_cmp(&values[a as usize]));
+        order.truncate(Self::TOP.min(order.len()));
+        per_column.index_select(&Tensor::new(order.as_slice(), x.device())?, 0)?.mean_all()
     }
 }
 
@@ -291,6 +298,17 @@ mod tests {
         // Each pair (x_i, y_0) has correlation^2 1/5 and the rest 0: a mean of 0.1.
         let pairwise = squared_cross_correlation(&x, &y).unwrap().to_scalar::<f32>().unwrap();
         assert!((pairwise - 0.1).abs() < 0.02, "{pairwise}");
+        // Columns of y that x does not carry do not dilute it: with 30 independent ones
+        // beside, the best 8 still hold column 0.
+        let params = Params::new(5);
+        let wide = LinearRead::new(params.builder(&Device::Cpu), 4, 32, 0.9).unwrap();
+        let widen = |y: &Tensor, rng: &mut rand_chacha::ChaCha8Rng| Tensor::cat(&[y, &linear_pair(y.dim(0).unwrap(), 1.0, rng).0.repeat((1, 8)).unwrap().narrow(1, 0, 30).unwrap()], 1).unwrap();
+        for _ in 0..30 {
+            let (x, y) = linear_pair(256, 1.0, &mut rng);
+            wide.observe(&x, &widen(&y, &mut rng)).unwrap();
+        }
+        let top = wide.r2(&x, &widen(&y, &mut rng)).unwrap().to_scalar::<f32>().unwrap();
+        assert!((top - 0.8 / 8.0).abs() < 0.02, "{top}");
         // The gradient reaches x.
         let xv = candle_core::Var::from_tensor(&x).unwrap();
         let g = read.r2(xv.as_tensor(), &y).unwrap().backward().unwrap();
