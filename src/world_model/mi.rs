@@ -298,8 +298,8 @@ mod tests {
         // Each pair (x_i, y_0) has correlation^2 1/5 and the rest 0: a mean of 0.1.
         let pairwise = squared_cross_correlation(&x, &y).unwrap().to_scalar::<f32>().unwrap();
         assert!((pairwise - 0.1).abs() < 0.02, "{pairwise}");
-        // Columns of y that x does not carry do not dilute it: with 30 independent ones
-        // beside, the best 8 still hold column 0.
+        // With 30 columns beside that x does not carry, the best 8 still hold column 0:
+        // 0.8 / 8, where a mean over all 32 would give 0.8 / 32.
         let params = Params::new(5);
         let wide = LinearRead::new(params.builder(&Device::Cpu), 4, 32, 0.9).unwrap();
         let widen = |y: &Tensor, rng: &mut rand_chacha::ChaCha8Rng| Tensor::cat(&[y, &linear_pair(y.dim(0).unwrap(), 1.0, rng).0.repeat((1, 8)).unwrap().narrow(1, 0, 30).unwrap()], 1).unwrap();
