@@ -169,12 +169,15 @@ pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
 /// learnt by Adam at the estimators' rate stays far from the least-squares one. The averages
 /// live in the estimators' variables (they get no gradient), so a checkpoint keeps them.
 pub struct LinearRead {
-    /// Exponential averages over batches of 1, x, y (rows), x^T x / N and x^T y / N.
-    mass: Tensor,
+    /// Batches seen, and running averages over them of x's and y's means and of the centred
+    /// covariances C_xx and C_xy. Each batch enters with weight max(1 - decay, 1 / batches),
+    /// and the covariances are moved around the moving mean, so every term stays centred:
+    /// E[x x^T] - E[x] E[x]^T in f32 loses C_xx to cancellation where h sits near +-1.
+    count: Tensor,
     mean_x: Tensor,
     mean_y: Tensor,
-    xx: Tensor,
-    xy: Tensor,
+    cxx: Tensor,
+    cxy: Tensor,
     /// The ridge solution on the averages, (P, Q).
     weight: Tensor,
     decay: f64,
@@ -188,28 +191,40 @@ impl LinearRead {
 
     pub fn new(vb: VarBuilder, p: usize, q: usize, decay: f64) -> Result<Self> {
         let zeros = |shape: (usize, usize), name: &str| vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0));
-        Ok(LinearRead { mass: zeros((1, 1), "mass")?, mean_x: zeros((1, p), "mean_x")?, mean_y: zeros((1, q), "mean_y")?, xx: zeros((p, p), "xx")?, xy: zeros((p, q), "xy")?, weight: zeros((p, q), "weight")?, decay })
+        Ok(LinearRead { count: zeros((1, 1), "count")?, mean_x: zeros((1, p), "mean_x")?, mean_y: zeros((1, q), "mean_y")?, cxx: zeros((p, p), "cxx")?, cxy: zeros((p, q), "cxy")?, weight: zeros((p, q), "weight")?, decay })
     }
 
     /// Fold a batch into the averages and solve the read again: W = (C_xx + lambda I)^-1 C_xy.
+    /// A solve that is not finite leaves the read as it was.
     pub fn observe(&self, x: &Tensor, y: &Tensor) -> Result<()> {
         let (x, y) = (x.detach(), y.detach());
         let (n, p, q) = (x.dim(0)? as f64, x.dim(1)?, y.dim(1)?);
-        let blend = |avg: &Tensor, batch: Tensor| avg.slice_set(&((avg * self.decay)? + (batch * (1.0 - self.decay))?)?, 0, 0);
-        blend(&self.mass, Tensor::ones((1, 1), x.dtype(), x.device())?)?;
-        blend(&self.mean_x, x.mean_keepdim(0)?)?;
-        blend(&self.mean_y, y.mean_keepdim(0)?)?;
-        blend(&self.xx, (x.t()?.matmul(&x)? / n)?)?;
-        blend(&self.xy, (x.t()?.matmul(&y)? / n)?)?;
-        let mass = self.mass.flatten_all()?.to_vec1::<f32>()?[0] as f64;
-        let (mx, my) = ((&self.mean_x / mass)?, (&self.mean_y / mass)?);
-        let centred = |m: &Tensor, a: &Tensor, b: &Tensor| -> Result<Vec<f64>> { ((m / mass)? - a.t()?.matmul(b)?)?.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1() };
-        let mut cxx = centred(&self.xx, &mx, &mx)?;
-        let cxy = centred(&self.xy, &mx, &my)?;
-        let ridge = Self::RIDGE * (0..p).map(|i| cxx[i * p + i]).sum::<f64>() / p as f64 + 1e-8;
-        (0..p).for_each(|i| cxx[i * p + i] += ridge);
-        let w: Vec<f32> = crate::linalg::cholesky_solve(&cxx, p, &cxy, q).into_iter().map(|v| v as f32).collect();
-        self.weight.slice_set(&Tensor::from_vec(w, (p, q), x.device())?, 0, 0)
+        let count = self.count.flatten_all()?.to_vec1::<f32>()?[0] as f64 + 1.0;
+        let a = (1.0 - self.decay).max(1.0 / count);
+        let (bx, by) = (x.mean_keepdim(0)?, y.mean_keepdim(0)?);
+        let (xc, yc) = (x.broadcast_sub(&bx)?, y.broadcast_sub(&by)?);
+        let mx = ((&self.mean_x * (1.0 - a))? + (&bx * a)?)?;
+        let my = ((&self.mean_y * (1.0 - a))? + (&by * a)?)?;
+        // C' = (1 - a) (C + d_old d_old^T) + a (C_batch + d_batch d_batch^T), d = mean - mean'.
+        let dx_old = (&self.mean_x - &mx)?;
+        let dy_old = (&self.mean_y - &my)?;
+        let dx_b = (&bx - &mx)?;
+        let dy_b = (&by - &my)?;
+        let cxx = (((&self.cxx + dx_old.t()?.matmul(&dx_old)?)? * (1.0 - a))? + (((xc.t()?.matmul(&xc)? / n)? + dx_b.t()?.matmul(&dx_b)?)? * a)?)?;
+        let cxy = (((&self.cxy + dx_old.t()?.matmul(&dy_old)?)? * (1.0 - a))? + (((xc.t()?.matmul(&yc)? / n)? + dx_b.t()?.matmul(&dy_b)?)? * a)?)?;
+        for (avg, new) in [(&self.mean_x, &mx), (&self.mean_y, &my), (&self.cxx, &cxx), (&self.cxy, &cxy)] {
+            avg.slice_set(new, 0, 0)?;
+        }
+        self.count.slice_set(&Tensor::full(count as f32, (1, 1), x.device())?, 0, 0)?;
+        let f64s = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1() };
+        let (mut a_xx, b_xy) = (f64s(&cxx)?, f64s(&cxy)?);
+        let ridge = Self::RIDGE * (0..p).map(|i| a_xx[i * p + i]).sum::<f64>() / p as f64 + 1e-8;
+        (0..p).for_each(|i| a_xx[i * p + i] += ridge);
+        let w: Vec<f32> = crate::linalg::cholesky_solve(&a_xx, p, &b_xy, q).into_iter().map(|v| v as f32).collect();
+        if w.iter().all(|v| v.is_finite()) {
+            self.weight.slice_set(&Tensor::from_vec(w, (p, q), x.device())?, 0, 0)?;
+        }
+        Ok(())
     }
 
     /// How much of y the read explains on this batch: corr(x w_j, y_j)^2 for each column j of
@@ -298,6 +313,17 @@ mod tests {
         // Each pair (x_i, y_0) has correlation^2 1/5 and the rest 0: a mean of 0.1.
         let pairwise = squared_cross_correlation(&x, &y).unwrap().to_scalar::<f32>().unwrap();
         assert!((pairwise - 0.1).abs() < 0.02, "{pairwise}");
+        // Columns with a large mean and a small spread (h near saturation) read as well:
+        // raw moments in f32 would lose their variance to cancellation.
+        let params = Params::new(6);
+        let narrow = LinearRead::new(params.builder(&Device::Cpu), 4, 2, 0.9).unwrap();
+        let squeeze = |x: &Tensor| ((x * 0.01).unwrap() + 30.0).unwrap();
+        for _ in 0..30 {
+            let (x, y) = linear_pair(256, 1.0, &mut rng);
+            narrow.observe(&squeeze(&x), &y).unwrap();
+        }
+        let r2 = narrow.r2(&squeeze(&x), &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((r2 - 0.4).abs() < 0.02, "{r2}");
         // With 30 columns beside that x does not carry, the best 8 still hold column 0:
         // 0.8 / 8, where a mean over all 32 would give 0.8 / 32.
         let params = Params::new(5);
