@@ -172,7 +172,8 @@ pub struct LinearRead {
     /// Batches seen, and running averages over them of x's and y's means and of the centred
     /// covariances C_xx and C_xy. Each batch enters with weight max(1 - decay, 1 / batches),
     /// and the covariances are moved around the moving mean, so every term stays centred:
-    /// E[x x^T] - E[x] E[x]^T in f32 loses C_xx to cancellation where h sits near +-1.
+    /// E[x x^T] - E[x] E[x]^T in f32 loses C_xx to cancellation for columns whose mean is
+    /// large against their spread (the test's columns at 30 +- 0.01 read NaN that way).
     count: Tensor,
     mean_x: Tensor,
     mean_y: Tensor,

@@ -1,6 +1,6 @@
 //! The world model's networks and its loss (DESIGN 3.3, 3.4).
 //!
-//! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)   (balanced, below)
+//! L = recon + reward + cont + sum_b beta_b max(KL(q_b || p_b), free_b)   (balanced: Dist::balanced_kl)
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
 //!   + lambda_nn_sr corr^2(nn; s^r)            (off by default; not in DESIGN 3.4),
