@@ -58,9 +58,12 @@ enum Command {
         /// A run directory written by `cip train`.
         #[arg(long)]
         run: PathBuf,
-        /// Fresh episodes to collect (70% fit the regressions, 30% score them).
+        /// Fresh episodes to collect at least (the first 70% fit the regressions, the rest score them).
         #[arg(long, default_value_t = 100)]
         episodes: usize,
+        /// Steps to collect at least (more episodes are added until there are).
+        #[arg(long, default_value_t = 10_000)]
+        steps: usize,
         /// Steps per episode at most.
         #[arg(long, default_value_t = 200)]
         max_steps: usize,
@@ -249,8 +252,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { run, episodes, video, seed } => {
             ifactor_cip::train::evaluate::eval_run(&run, episodes, video.as_deref(), seed)?;
         }
-        Command::Probe { run, episodes, max_steps } => {
-            ifactor_cip::train::probe_run::probe(&run, episodes, max_steps)?;
+        Command::Probe { run, episodes, steps, max_steps } => {
+            ifactor_cip::train::probe_run::probe(&run, episodes, steps, max_steps)?;
         }
         Command::Causal { csv, out } => {
             let (names, cols) = ifactor_cip::cip::lingam::read_csv(&csv)?;

@@ -47,7 +47,7 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     assert!(std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")));
     // The probe collects with the run's env options: probe a run without injected faults.
     assert!(train(&dir, &[]).status.success());
-    let probe = cip(&["probe", "--run", dir.to_str().unwrap(), "--episodes", "6"]);
+    let probe = cip(&["probe", "--run", dir.to_str().unwrap(), "--episodes", "6", "--steps", "0"]);
     assert!(probe.status.success(), "{}", String::from_utf8_lossy(&probe.stderr));
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("probe.json")).unwrap()).unwrap();
     assert!(report["r2"]["ar"]["cartpole"].is_number() && report["r2"]["ar.z"]["cartpole"].is_number() && dir.join("plots/probe.png").exists());

@@ -48,40 +48,42 @@ struct Episode {
     factors: Vec<BTreeMap<String, Vec<f32>>>,
 }
 
-fn collect(env: &mut PyEnv, episodes: usize, max_steps: usize, seed: u64) -> Result<Vec<Episode>> {
+/// Fresh episodes until there are at least `episodes` of them and `steps` steps in all.
+fn collect(env: &mut PyEnv, episodes: usize, steps: usize, max_steps: usize, seed: u64) -> Result<Vec<Episode>> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let a_dim = env.spec().action.dim();
-    (0..episodes)
-        .map(|k| {
-            let (obs, f) = env.reset(Some(seed + k as u64))?;
-            let mut ep = Episode { frames: obs.flatten_all()?.to_vec1::<u8>()?, prev_actions: vec![0.0; a_dim], factors: vec![f] };
-            for _ in 0..max_steps {
-                let a = random_action(&env.spec().action, &mut rng);
-                let step = env.step(&Tensor::new(a.as_slice(), &Device::Cpu)?)?;
-                ep.frames.extend(step.obs.flatten_all()?.to_vec1::<u8>()?);
-                ep.prev_actions.extend(&a);
-                let done = step.done();
-                ep.factors.push(step.factors);
-                if done {
-                    break;
-                }
+    let (mut eps, mut total) = (Vec::new(), 0);
+    while eps.len() < episodes || total < steps {
+        let (obs, f) = env.reset(Some(seed + eps.len() as u64))?;
+        let mut ep = Episode { frames: obs.flatten_all()?.to_vec1::<u8>()?, prev_actions: vec![0.0; a_dim], factors: vec![f] };
+        for _ in 0..max_steps {
+            let a = random_action(&env.spec().action, &mut rng);
+            let step = env.step(&Tensor::new(a.as_slice(), &Device::Cpu)?)?;
+            ep.frames.extend(step.obs.flatten_all()?.to_vec1::<u8>()?);
+            ep.prev_actions.extend(&a);
+            let done = step.done();
+            ep.factors.push(step.factors);
+            if done {
+                break;
             }
-            Ok(ep)
-        })
-        .collect()
+        }
+        total += ep.factors.len();
+        eps.push(ep);
+    }
+    Ok(eps)
 }
 
-pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
+pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Result<R2Table> {
     let cfg = run_config(run)?;
     let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
     let spec = env.spec().clone();
     let learner = load_world_model(run, &cfg, spec.action.dim(), spec.action.is_discrete())?;
     let model = &learner.model;
-    println!("collecting {episodes} fresh episodes of {}", spec.task);
-    let eps = collect(&mut env, episodes, max_steps, 1_000_003)?;
+    println!("collecting at least {episodes} fresh episodes and {steps} steps of {}", spec.task);
+    let eps = collect(&mut env, episodes, steps, max_steps, 1_000_003)?;
     let mut noise = Noise::new(17);
     let (mut features, mut factors) = (BTreeMap::<String, Vec<Vec<f64>>>::new(), BTreeMap::<String, Vec<Vec<f64>>>::new());
-    let mut is_train = Vec::new();
+    let (mut episode, mut is_train) = (Vec::new(), Vec::new());
     let mut recon_rows: Option<Vec<Vec<RgbImage>>> = None;
     for (k, ep) in eps.iter().enumerate() {
         let len = ep.factors.len();
@@ -103,7 +105,8 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
                 factors.entry(g.clone()).or_default().push(v.iter().map(|&v| v as f64).collect());
             }
         }
-        is_train.extend(std::iter::repeat_n(k < episodes * 7 / 10, len));
+        episode.extend(std::iter::repeat_n(k, len));
+        is_train.extend(std::iter::repeat_n(k < eps.len() * 7 / 10, len));
         if recon_rows.is_none() && len >= 8 {
             let pick: Vec<u32> = (0..8).map(|i| (i * (len - 1) / 7) as u32).collect();
             let idx = Tensor::new(pick.as_slice(), &Device::Cpu)?;
@@ -117,7 +120,7 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
     if is_train.iter().all(|&t| t) || !is_train.iter().any(|&t| t) {
         return Err(Error::Msg("probe: need at least 2 episodes (a train and a held-out part)".into()));
     }
-    let table = r2_table(&features, &factors, &is_train);
+    let table = r2_table(&features, &factors, &episode, &is_train);
     print_table(&table);
     let plots_dir = run.join("plots");
     std::fs::create_dir_all(&plots_dir).map_err(|e| Error::io(&plots_dir, e))?;
@@ -130,7 +133,7 @@ pub fn probe(run: &Path, episodes: usize, max_steps: usize) -> Result<R2Table> {
     }
     let means: BTreeMap<&String, BTreeMap<&String, f64>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, r.mean)).collect())).collect();
     let per_variable: BTreeMap<&String, BTreeMap<&String, &Vec<Option<f64>>>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, &r.per_variable)).collect())).collect();
-    let out = json!({"task": spec.task, "episodes": episodes, "steps": is_train.len(), "r2": means, "r2_per_variable": per_variable});
+    let out = json!({"task": spec.task, "episodes": eps.len(), "steps": is_train.len(), "r2": means, "r2_per_variable": per_variable});
     std::fs::write(run.join("probe.json"), serde_json::to_string_pretty(&out).map_err(|e| Error::Msg(e.to_string()))?).map_err(|e| Error::io(run, e))?;
     println!("wrote {}, {} and {}", run.join("probe.json").display(), plots_dir.join("probe.png").display(), plots_dir.join("probe_recon.png").display());
     Ok(table)
