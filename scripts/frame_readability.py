@@ -1,7 +1,9 @@
 """How much of each cartpole the frames themselves show, as a reference for `cip probe`.
 
-Ridge regression, as the probe does it (standardised features; the penalty picked on the
-last fifth of the training rows; R^2 on the last 30%, held out), but from raw pixels
+Ridge regression the way `cip probe` did it until session 15 (standardised features; the
+penalty picked on the last fifth of the training rows; R^2 on the last 30%, held out; the
+probe now scales its penalty by the mean feature variance and picks it by 5-fold
+cross-validation over episodes), but from raw pixels
 instead of a latent block: the grayscale rows of the group's band (main cartpole rows 0-35,
 second cartpole rows 37-59) in the last 3 frames, to the group's four factors, on
 random-action episodes of `cartpole_factors`.

@@ -92,11 +92,11 @@ pub struct WorldModelConfig {
     /// MI terms cannot see a redundant copy of s^r in nn (given s_t-1 and s^r_t it tells
     /// nothing more about a or r); this term prices a linear one.
     pub lambda_nn_sr: f64,
-    /// Weight of how much of s^r's posterior features a ridge read of nn's explains (0 turns
-    /// it off; not in DESIGN 3.4): R^2 over the 8 columns of s^r it reads best
+    /// Weight of how much of s^r's posterior features a linear read of nn's explains (0 turns
+    /// it off; not in DESIGN 3.4): the mean squared correlation of the top 8 canonical pairs
     /// ([`super::mi::LinearRead`]). The read is solved on moments averaged over batches, so
-    /// it finds a copy of s^r along a few of nn's directions, which `lambda_nn_sr`'s mean
-    /// over all column pairs dilutes.
+    /// it finds a copy of s^r along a few directions of nn and of s^r, which
+    /// `lambda_nn_sr`'s mean over all column pairs dilutes.
     pub lambda_nn_read: f64,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,

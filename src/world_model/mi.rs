@@ -164,39 +164,64 @@ pub fn squared_cross_correlation(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     (standardised(x)?.t()?.matmul(&standardised(y)?)? / n)?.sqr()?.mean_all()
 }
 
-/// A ridge read of y (N, Q) from x (N, P), solved on exponential averages of the batches'
-/// moments rather than fitted by gradient steps: a linear read of 140 drifting columns
-/// learnt by Adam at the estimators' rate stays far from the least-squares one. The averages
-/// live in the estimators' variables (they get no gradient), so a checkpoint keeps them.
+/// A canonical read of y (N, Q) from x (N, P): the ridge read W = (C_xx + lambda I)^-1 C_xy
+/// and the top canonical directions B of y (Q, K), so that x W b_k and y b_k are the k-th
+/// pair of canonical variates. Solved on exponential averages of the batches' moments, not
+/// fitted by gradient steps: a linear read of 140 drifting columns learnt by Adam at the
+/// estimators' rate stays far from the least-squares one. The averages live in the
+/// estimators' variables (they get no gradient), so a checkpoint keeps them.
+///
+/// Why canonical directions rather than y's own columns: a copy of a few state variables in
+/// x shows along a few directions of y, and those need not be columns. Scored per column,
+/// the copy could move to directions that mix many columns and be read less in each.
 pub struct LinearRead {
     /// Batches seen, and running averages over them of x's and y's means and of the centred
-    /// covariances C_xx and C_xy. Each batch enters with weight max(1 - decay, 1 / batches),
-    /// and the covariances are moved around the moving mean, so every term stays centred:
-    /// E[x x^T] - E[x] E[x]^T in f32 loses C_xx to cancellation for columns whose mean is
-    /// large against their spread (the test's columns at 30 +- 0.01 read NaN that way).
+    /// covariances C_xx, C_xy and C_yy. Each batch enters with weight max(1 - decay, 1 /
+    /// batches), and the covariances are moved around the moving mean, so every term stays
+    /// centred: E[x x^T] - E[x] E[x]^T in f32 loses C_xx to cancellation for columns whose
+    /// mean is large against their spread (the test's columns at 30 +- 0.01 read NaN that way).
     count: Tensor,
     mean_x: Tensor,
     mean_y: Tensor,
     cxx: Tensor,
     cxy: Tensor,
+    cyy: Tensor,
     /// The ridge solution on the averages, (P, Q).
     weight: Tensor,
+    /// The top K canonical directions of y, (Q, K), and the same in y's whitened
+    /// coordinates (L^T B, where C_yy + lambda I = L L^T), which the next solve starts from.
+    directions: Tensor,
+    whitened: Tensor,
     decay: f64,
 }
 
 impl LinearRead {
-    /// Ridge penalty, relative to the mean variance of x's columns.
+    /// Ridge penalty, relative to the mean variance of the columns, on x's and on y's side.
     const RIDGE: f64 = 1e-3;
-    /// How many of y's columns the penalty averages over: those the read explains best.
+    /// How many canonical pairs the penalty averages over.
     pub const TOP: usize = 8;
+    /// Subspace iterations per solve, each started from the last solve's directions.
+    const ITERATIONS: usize = 5;
 
     pub fn new(vb: VarBuilder, p: usize, q: usize, decay: f64) -> Result<Self> {
+        let k = Self::TOP.min(q);
         let zeros = |shape: (usize, usize), name: &str| vb.get_with_hints(shape, name, candle_nn::Init::Const(0.0));
-        Ok(LinearRead { count: zeros((1, 1), "count")?, mean_x: zeros((1, p), "mean_x")?, mean_y: zeros((1, q), "mean_y")?, cxx: zeros((p, p), "cxx")?, cxy: zeros((p, q), "cxy")?, weight: zeros((p, q), "weight")?, decay })
+        Ok(LinearRead {
+            count: zeros((1, 1), "count")?,
+            mean_x: zeros((1, p), "mean_x")?,
+            mean_y: zeros((1, q), "mean_y")?,
+            cxx: zeros((p, p), "cxx")?,
+            cxy: zeros((p, q), "cxy")?,
+            cyy: zeros((q, q), "cyy")?,
+            weight: zeros((p, q), "weight")?,
+            directions: zeros((q, k), "directions")?,
+            whitened: zeros((q, k), "whitened")?,
+            decay,
+        })
     }
 
-    /// Fold a batch into the averages and solve the read again: W = (C_xx + lambda I)^-1 C_xy.
-    /// A solve that is not finite leaves the read as it was.
+    /// Fold a batch into the averages and solve the read again. A solve that is not finite
+    /// leaves the read as it was.
     pub fn observe(&self, x: &Tensor, y: &Tensor) -> Result<()> {
         let (x, y) = (x.detach(), y.detach());
         let (n, p, q) = (x.dim(0)? as f64, x.dim(1)?, y.dim(1)?);
@@ -206,44 +231,82 @@ impl LinearRead {
         let (xc, yc) = (x.broadcast_sub(&bx)?, y.broadcast_sub(&by)?);
         let mx = ((&self.mean_x * (1.0 - a))? + (&bx * a)?)?;
         let my = ((&self.mean_y * (1.0 - a))? + (&by * a)?)?;
-        // C' = (1 - a) (C + d_old d_old^T) + a (C_batch + d_batch d_batch^T), d = mean - mean'.
-        let dx_old = (&self.mean_x - &mx)?;
-        let dy_old = (&self.mean_y - &my)?;
-        let dx_b = (&bx - &mx)?;
-        let dy_b = (&by - &my)?;
-        let cxx = (((&self.cxx + dx_old.t()?.matmul(&dx_old)?)? * (1.0 - a))? + (((xc.t()?.matmul(&xc)? / n)? + dx_b.t()?.matmul(&dx_b)?)? * a)?)?;
-        let cxy = (((&self.cxy + dx_old.t()?.matmul(&dy_old)?)? * (1.0 - a))? + (((xc.t()?.matmul(&yc)? / n)? + dx_b.t()?.matmul(&dy_b)?)? * a)?)?;
-        for (avg, new) in [(&self.mean_x, &mx), (&self.mean_y, &my), (&self.cxx, &cxx), (&self.cxy, &cxy)] {
+        // C' = (1 - a) (C + d_old e_old^T) + a (C_batch + d_batch e_batch^T), d = mean - mean'.
+        let (dx_old, dy_old, dx_b, dy_b) = ((&self.mean_x - &mx)?, (&self.mean_y - &my)?, (&bx - &mx)?, (&by - &my)?);
+        let moved = |c: &Tensor, d_old: &Tensor, e_old: &Tensor, uc: &Tensor, vc: &Tensor, d_b: &Tensor, e_b: &Tensor| -> Result<Tensor> {
+            ((c + d_old.t()?.matmul(e_old)?)? * (1.0 - a))? + (((uc.t()?.matmul(vc)? / n)? + d_b.t()?.matmul(e_b)?)? * a)?
+        };
+        let cxx = moved(&self.cxx, &dx_old, &dx_old, &xc, &xc, &dx_b, &dx_b)?;
+        let cxy = moved(&self.cxy, &dx_old, &dy_old, &xc, &yc, &dx_b, &dy_b)?;
+        let cyy = moved(&self.cyy, &dy_old, &dy_old, &yc, &yc, &dy_b, &dy_b)?;
+        for (avg, new) in [(&self.mean_x, &mx), (&self.mean_y, &my), (&self.cxx, &cxx), (&self.cxy, &cxy), (&self.cyy, &cyy)] {
             avg.slice_set(new, 0, 0)?;
         }
         self.count.slice_set(&Tensor::full(count as f32, (1, 1), x.device())?, 0, 0)?;
         let f64s = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1() };
-        let (mut a_xx, b_xy) = (f64s(&cxx)?, f64s(&cxy)?);
-        let ridge = Self::RIDGE * (0..p).map(|i| a_xx[i * p + i]).sum::<f64>() / p as f64 + 1e-8;
-        (0..p).for_each(|i| a_xx[i * p + i] += ridge);
-        let w: Vec<f32> = crate::linalg::cholesky_solve(&a_xx, p, &b_xy, q).into_iter().map(|v| v as f32).collect();
-        if w.iter().all(|v| v.is_finite()) {
-            self.weight.slice_set(&Tensor::from_vec(w, (p, q), x.device())?, 0, 0)?;
+        let (w, directions, whitened) = canonical(f64s(&cxx)?, &f64s(&cxy)?, f64s(&cyy)?, &f64s(&self.whitened)?, p, q);
+        if w.iter().chain(&directions).chain(&whitened).all(|v| v.is_finite()) {
+            let k = directions.len() / q;
+            let f32s = |v: Vec<f64>, shape: (usize, usize)| Tensor::from_vec(v.into_iter().map(|v| v as f32).collect::<Vec<_>>(), shape, x.device());
+            self.weight.slice_set(&f32s(w, (p, q))?, 0, 0)?;
+            self.directions.slice_set(&f32s(directions, (q, k))?, 0, 0)?;
+            self.whitened.slice_set(&f32s(whitened, (q, k))?, 0, 0)?;
         }
         Ok(())
     }
 
-    /// How much of y the read explains on this batch: corr(x w_j, y_j)^2 for each column j of
-    /// y, the read held fixed so that the gradient reaches x alone, averaged over the
-    /// [`LinearRead::TOP`] columns it reads best. A copy of a few state variables shows in a
-    /// few of y's columns, and a mean over all of them would dilute it, as
-    /// [`squared_cross_correlation`]'s mean over every pair of columns does. Each term is the
-    /// column's R^2 where the read is the least-squares one, about 1 / N for independent x
-    /// and y, and 0 before the first [`LinearRead::observe`].
+    /// How much of y the read explains on this batch: corr(x W b_k, y b_k)^2 for each of the
+    /// [`LinearRead::TOP`] canonical directions b_k, W and B held fixed so that the gradient
+    /// reaches x alone, averaged. Where the read is the least-squares one each term is a
+    /// squared canonical correlation, about 1 / N for independent x and y; 0 before the
+    /// first [`LinearRead::observe`].
     pub fn r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)? as f64;
-        let per_column = ((standardised(&x.matmul(&self.weight)?)? * standardised(y)?)?.sum(0)? / n)?.sqr()?;
-        let values = per_column.to_vec1::<f32>()?;
-        let mut order: Vec<u32> = (0..values.len() as u32).collect();
-        order.sort_by(|&a, &b| values[b as usize].total_cmp(&values[a as usize]));
-        order.truncate(Self::TOP.min(order.len()));
-        per_column.index_select(&Tensor::new(order.as_slice(), x.device())?, 0)?.mean_all()
+        let (read, target) = (x.matmul(&self.weight)?.matmul(&self.directions)?, y.matmul(&self.directions)?);
+        ((standardised(&read)? * standardised(&target)?)?.sum(0)? / n)?.sqr()?.mean_all()
     }
+}
+
+/// Canonical correlation analysis on covariances (row-major f64): the ridge read W =
+/// (C_xx + r_x I)^-1 C_xy, and the top K eigenvectors of L^-1 C_yx W L^-T, where
+/// C_yy + r_y I = L L^T (its eigenvalues are the squared canonical correlations), found by
+/// subspace iteration from `start` (Q, K; zeros for none) and returned both as they are
+/// and as y-directions B = L^-T V.
+fn canonical(mut cxx: Vec<f64>, cxy: &[f64], mut cyy: Vec<f64>, start: &[f64], p: usize, q: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::linalg::{cholesky, cholesky_solve, matmul, solve_triangular, symmetric_eigen, transpose};
+    let k = start.len() / q;
+    for (c, d) in [(&mut cxx, p), (&mut cyy, q)] {
+        let ridge = LinearRead::RIDGE * (0..d).map(|i| c[i * d + i]).sum::<f64>() / d as f64 + 1e-8;
+        (0..d).for_each(|i| c[i * d + i] += ridge);
+    }
+    let w = cholesky_solve(&cxx, p, cxy, q);
+    let l = cholesky(&cyy, q);
+    // M = L^-1 G L^-T with G = C_yx W, symmetric.
+    let g = matmul(&transpose(cxy, p, q), &w, q, p, q);
+    let m = solve_triangular(&l, q, &transpose(&solve_triangular(&l, q, &g, q, false), q, q), q, false);
+    let mut v: Vec<f64> = if start.iter().any(|&s| s != 0.0) { start.to_vec() } else { (0..q * k).map(|i| if i / k == i % k { 1.0 } else { 0.0 }).collect() };
+    for _ in 0..LinearRead::ITERATIONS {
+        v = orthonormal_columns(&matmul(&m, &v, q, q, k), q, k);
+    }
+    // Rayleigh-Ritz: rotate the subspace onto M's eigenvectors in it, largest first.
+    let (_, rotation) = symmetric_eigen(&matmul(&transpose(&v, q, k), &matmul(&m, &v, q, q, k), k, q, k), k);
+    let v = matmul(&v, &rotation, q, k, k);
+    let directions = solve_triangular(&l, q, &v, k, true);
+    (w, directions, v)
+}
+
+/// The columns of A (r x c, row-major) made orthonormal by modified Gram-Schmidt.
+fn orthonormal_columns(a: &[f64], r: usize, c: usize) -> Vec<f64> {
+    let mut a = a.to_vec();
+    for j in 0..c {
+        for i in 0..j {
+            let d: f64 = (0..r).map(|t| a[t * c + i] * a[t * c + j]).sum();
+            (0..r).for_each(|t| a[t * c + j] -= d * a[t * c + i]);
+        }
+        let norm = (0..r).map(|t| a[t * c + j].powi(2)).sum::<f64>().sqrt().max(1e-300);
+        (0..r).for_each(|t| a[t * c + j] /= norm);
+    }
+    a
 }
 
 #[cfg(test)]
@@ -336,6 +399,23 @@ mod tests {
         }
         let top = wide.r2(&x, &widen(&y, &mut rng)).unwrap().to_scalar::<f32>().unwrap();
         assert!((top - 0.8 / 8.0).abs() < 0.02, "{top}");
+        // The same 32 columns, the 30 unread ones 10 times as loud, mixed by an orthogonal
+        // (Hadamard) matrix: every column holds 1/32 of y_0 beside 1/32 of the loud ones, so
+        // no column reads better than 0.002, yet the first canonical pair holds all of y_0.
+        let hadamard: Vec<f32> = (0..32 * 32).map(|k: u32| (if ((k / 32) & (k % 32)).count_ones() % 2 == 0 { 1.0 } else { -1.0 }) / 32f32.sqrt()).collect();
+        let hadamard = Tensor::from_vec(hadamard, (32, 32), &Device::Cpu).unwrap();
+        let loud = |y: &Tensor, rng: &mut rand_chacha::ChaCha8Rng| {
+            let w = widen(y, rng);
+            Tensor::cat(&[&w.narrow(1, 0, 2).unwrap(), &(w.narrow(1, 2, 30).unwrap() * 10.0).unwrap()], 1).unwrap().matmul(&hadamard).unwrap()
+        };
+        let params = Params::new(7);
+        let mixed = LinearRead::new(params.builder(&Device::Cpu), 4, 32, 0.9).unwrap();
+        for _ in 0..30 {
+            let (x, y) = linear_pair(256, 1.0, &mut rng);
+            mixed.observe(&x, &loud(&y, &mut rng)).unwrap();
+        }
+        let spread = mixed.r2(&x, &loud(&y, &mut rng)).unwrap().to_scalar::<f32>().unwrap();
+        assert!((spread - 0.8 / 8.0).abs() < 0.02, "{spread}");
         // The gradient reaches x.
         let xv = candle_core::Var::from_tensor(&x).unwrap();
         let g = read.r2(xv.as_tensor(), &y).unwrap().backward().unwrap();

@@ -4,13 +4,14 @@
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
 //!   + lambda_nn_sr corr^2(nn; s^r)            (off by default; not in DESIGN 3.4),
-//!   + lambda_nn_read R^2(s^r | ridge read of nn)    (the same),
+//!   + lambda_nn_read R^2(s^r | linear read of nn)   (the same),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
 //! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]); corr^2 is the mean
 //! squared cross-correlation of the posterior features [h, mean z] of nn and of s^r
-//! ([`super::mi::squared_cross_correlation`]), and R^2 how much of s^r's features a ridge
-//! read of nn's explains, on the 8 columns it reads best ([`super::mi::LinearRead::r2`]).
+//! ([`super::mi::squared_cross_correlation`]), and R^2 how much of s^r's features a linear
+//! read of nn's explains, as the mean squared correlation of their top 8 canonical pairs
+//! ([`super::mi::LinearRead::r2`]).
 //! The conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
