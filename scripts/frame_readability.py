@@ -1,16 +1,15 @@
 """How much of each cartpole the frames themselves show, as a reference for `cip probe`.
 
-Ridge regression the way `cip probe` did it until session 15 (standardised features; the
-penalty picked on the last fifth of the training rows; R^2 on the last 30%, held out; the
-probe now scales its penalty by the mean feature variance and picks it by 5-fold
-cross-validation over episodes), but from raw pixels
-instead of a latent block: the grayscale rows of the group's band (main cartpole rows 0-35,
-second cartpole rows 37-59) in the last 3 frames, to the group's four factors, on
-random-action episodes of `cartpole_factors`.
+The ridge regression `cip probe` fits (centred features, penalty lambda times the mean
+feature variance, lambda from 1e-5 ... 100 by 5-fold cross-validation over the fitting
+episodes, R^2 on the last 30% of the episodes), but from raw pixels instead of a latent
+block: the grayscale rows of the group's band (main cartpole rows 0-35, second cartpole rows
+37-59) in the last 3 frames, to the group's four factors, on random-action episodes of
+`cartpole_factors`. The fit is solved in its dual form, since there are more pixels than rows.
 It bounds nothing, since a nonlinear read or a longer history can do better, but a latent
 block whose R^2 falls far below this has not kept what a linear read of 3 frames sees.
 
-    .venv/bin/python scripts/frame_readability.py [env steps, default 8000]
+    .venv/bin/python scripts/frame_readability.py [env steps, default 10000]
 """
 
 import sys
@@ -25,11 +24,17 @@ BANDS = {"cartpole": slice(0, 36), "distractor": slice(37, 60)}
 HISTORY = 3
 
 
+LAMBDAS = 10.0 ** np.arange(-5, 3)
+FOLDS = 5
+
+
 def collect(steps: int):
+    """(pixels, factors) per group, and each row's episode index."""
     env = envs_py.make("cartpole_factors", seed=0)
     rng = np.random.default_rng(0)
     x = {g: [] for g in BANDS}
     y = {g: [] for g in BANDS}
+    episode, k = [], 0
     obs, _ = env.reset()
     frames = [obs.mean(-1) / 255.0] * HISTORY
     for _ in range(steps):
@@ -38,32 +43,47 @@ def collect(steps: int):
         for g, band in BANDS.items():
             x[g].append(np.concatenate([f[band].ravel() for f in frames]))
             y[g].append(info["factors"][g])
+        episode.append(k)
         if terminated or truncated:
             obs, _ = env.reset()
             frames = [obs.mean(-1) / 255.0] * HISTORY
-    return {g: (np.array(x[g]), np.array(y[g])) for g in BANDS}
+            k += 1
+    return {g: (np.array(x[g]), np.array(y[g])) for g in BANDS}, np.array(episode)
 
 
-def held_out_r2(x: np.ndarray, y: np.ndarray):
-    """Per-dimension R^2 on the last 30% of the rows."""
-    train, test = int(0.7 * len(x)), slice(int(0.7 * len(x)), None)
-    fit, pick = slice(0, int(0.8 * train)), slice(int(0.8 * train), train)
-    x = (x - x[:train].mean(0)) / (x[:train].std(0) + 1e-6)
+def ridge_predictions(x_fit, y_fit, x_new):
+    """Predictions on `x_new` of the ridge fitted on (x_fit, y_fit), one per lambda.
 
-    def ridge(penalty):
-        y_mean = y[fit].mean(0)
-        w = np.linalg.solve(x[fit].T @ x[fit] + penalty * np.eye(x.shape[1]), x[fit].T @ (y[fit] - y_mean))
-        return lambda rows: x[rows] @ w + y_mean
+    W = (Xc^T Xc + lambda * tr(Xc^T Xc) / d * I)^-1 Xc^T Yc = Xc^T (K + mu I)^-1 Yc with
+    K = Xc Xc^T, so one eigendecomposition of K serves every lambda."""
+    x_mean, y_mean = x_fit.mean(0), y_fit.mean(0)
+    xc = x_fit - x_mean
+    e, u = np.linalg.eigh(xc @ xc.T)
+    g = (x_new - x_mean) @ xc.T @ u
+    uty = u.T @ (y_fit - y_mean)
+    mu = LAMBDAS * e.sum() / x_fit.shape[1]
+    return [g @ (uty / (e + m)[:, None]) + y_mean for m in mu]
 
-    def r2(predict, rows):
-        return 1 - ((y[rows] - predict(rows)) ** 2).sum(0) / ((y[rows] - y[rows].mean(0)) ** 2).sum(0)
 
-    best = max((ridge(p) for p in (1.0, 10.0, 100.0, 1000.0)), key=lambda f: r2(f, pick).mean())
-    return r2(best, test)
+def r2(y, pred):
+    return 1 - ((y - pred) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
+
+
+def held_out_r2(x, y, episode):
+    """Per-dimension R^2 on the last 30% of the episodes, lambda chosen by cross-validation."""
+    train = episode < int(0.7 * (episode.max() + 1))
+    fold = episode % FOLDS
+    cv = np.zeros((len(LAMBDAS),) + y[train].shape)
+    for f in range(FOLDS):
+        fit, score = train & (fold != f), train & (fold == f)
+        cv[:, score[train]] = ridge_predictions(x[fit], y[fit], x[score])
+    best = max(range(len(LAMBDAS)), key=lambda i: r2(y[train], cv[i]).mean())
+    return r2(y[~train], ridge_predictions(x[train], y[train], x[~train])[best])
 
 
 if __name__ == "__main__":
-    steps = int(sys.argv[1]) if len(sys.argv) > 1 else 8000
-    for group, (x, y) in collect(steps).items():
-        r2 = held_out_r2(x, y)
-        print(f"{group}: R^2 from {HISTORY} frames' pixels, (x, x_dot, theta, theta_dot) = {np.round(r2, 2)}, mean {r2.mean():.2f}")
+    steps = int(sys.argv[1]) if len(sys.argv) > 1 else 10000
+    groups, episode = collect(steps)
+    for group, (x, y) in groups.items():
+        r2_ = held_out_r2(x, y, episode)
+        print(f"{group}: R^2 from {HISTORY} frames' pixels, (x, x_dot, theta, theta_dot) = {np.round(r2_, 2)}, mean {r2_.mean():.2f}")
