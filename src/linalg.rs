@@ -58,6 +58,20 @@ pub fn matmul(a: &[f64], b: &[f64], r: usize, k: usize, c: usize) -> Vec<f64> {
     out
 }
 
+/// The columns of A (r x c, row-major) made orthonormal by modified Gram-Schmidt.
+pub fn orthonormal_columns(a: &[f64], r: usize, c: usize) -> Vec<f64> {
+    let mut a = a.to_vec();
+    for j in 0..c {
+        for i in 0..j {
+            let d: f64 = (0..r).map(|t| a[t * c + i] * a[t * c + j]).sum();
+            (0..r).for_each(|t| a[t * c + j] -= d * a[t * c + i]);
+        }
+        let norm = (0..r).map(|t| a[t * c + j].powi(2)).sum::<f64>().sqrt().max(1e-300);
+        (0..r).for_each(|t| a[t * c + j] /= norm);
+    }
+    a
+}
+
 /// Eigenvalues and eigenvectors of a small symmetric A (n x n, row-major) by cyclic Jacobi
 /// rotations, sorted by descending eigenvalue; eigenvector i is column i of the second
 /// result (n x n, row-major).

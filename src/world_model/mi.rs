@@ -273,7 +273,7 @@ impl LinearRead {
 /// subspace iteration from `start` (Q, K; zeros for none) and returned both as they are
 /// and as y-directions B = L^-T V.
 fn canonical(mut cxx: Vec<f64>, cxy: &[f64], mut cyy: Vec<f64>, start: &[f64], p: usize, q: usize) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
-    use crate::linalg::{cholesky, cholesky_solve, matmul, solve_triangular, symmetric_eigen, transpose};
+    use crate::linalg::{cholesky, cholesky_solve, matmul, orthonormal_columns, solve_triangular, symmetric_eigen, transpose};
     let k = start.len() / q;
     for (c, d) in [(&mut cxx, p), (&mut cyy, q)] {
         let ridge = LinearRead::RIDGE * (0..d).map(|i| c[i * d + i]).sum::<f64>() / d as f64 + 1e-8;
@@ -293,20 +293,6 @@ fn canonical(mut cxx: Vec<f64>, cxy: &[f64], mut cyy: Vec<f64>, start: &[f64], p
     let v = matmul(&v, &rotation, q, k, k);
     let directions = solve_triangular(&l, q, &v, k, true);
     (w, directions, v)
-}
-
-/// The columns of A (r x c, row-major) made orthonormal by modified Gram-Schmidt.
-fn orthonormal_columns(a: &[f64], r: usize, c: usize) -> Vec<f64> {
-    let mut a = a.to_vec();
-    for j in 0..c {
-        for i in 0..j {
-            let d: f64 = (0..r).map(|t| a[t * c + i] * a[t * c + j]).sum();
-            (0..r).for_each(|t| a[t * c + j] -= d * a[t * c + i]);
-        }
-        let norm = (0..r).map(|t| a[t * c + j].powi(2)).sum::<f64>().sqrt().max(1e-300);
-        (0..r).for_each(|t| a[t * c + j] /= norm);
-    }
-    a
 }
 
 #[cfg(test)]
