@@ -98,6 +98,11 @@ pub struct WorldModelConfig {
     /// it finds a copy of s^r along a few directions of nn and of s^r, which
     /// `lambda_nn_sr`'s mean over all column pairs dilutes.
     pub lambda_nn_read: f64,
+    /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
+    /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
+    /// so nn's GRU carries no copy of s^r, and a copy in nn's posterior costs KL its prior
+    /// cannot predict.
+    pub closed_irrelevant: bool,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
@@ -132,6 +137,7 @@ impl Default for WorldModelConfig {
             lambda_r: 0.1,
             lambda_nn_sr: 0.0,
             lambda_nn_read: 0.0,
+            closed_irrelevant: false,
             min_std: 0.1,
             continuation: false,
             cont_scale: 1.0,

@@ -10,7 +10,10 @@
 //! | an | ar, nr, an, nn | yes |
 //! | nn | ar, nr, an, nn | no |
 //!
-//! so the reward-relevant part s^r = (ar, nr) is a closed latent MDP. The posterior
+//! so the reward-relevant part s^r = (ar, nr) is a closed latent MDP. With
+//! `closed_irrelevant` (not in DESIGN 3.2) an and nn read only z_an, z_nn, and the
+//! reward-irrelevant part is a closed latent MDP too: the two halves meet only in the
+//! posterior and the decoder. The posterior
 //! q(z_t | h_t, e_t) is one MLP over all h and the frame embedding e_t, split per block.
 
 use candle_core::{Module, Result, Tensor, D};
@@ -20,8 +23,17 @@ use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
 use crate::nn::{softplus, GruCell};
 use crate::train::noise::Noise;
 
-/// The blocks whose z each block's transition reads, and whether it reads the action.
-const READS: [(&[usize], bool); 4] = [(&[AR, NR], true), (&[AR, NR], false), (&[AR, NR, AN, NN], true), (&[AR, NR, AN, NN], false)];
+/// The blocks whose z block `b`'s transition reads, and whether it reads the action (the
+/// table above).
+fn reads(b: usize, closed_irrelevant: bool) -> (&'static [usize], bool) {
+    let irrelevant: &'static [usize] = if closed_irrelevant { &[AN, NN] } else { &[AR, NR, AN, NN] };
+    match b {
+        AR => (REWARD_RELEVANT, true),
+        NR => (REWARD_RELEVANT, false),
+        AN => (irrelevant, true),
+        _ => (irrelevant, false),
+    }
+}
 
 /// Blocks of the reward-relevant state s^r.
 pub const REWARD_RELEVANT: &[usize] = &[AR, NR];
@@ -111,6 +123,7 @@ pub struct Rssm {
     stoch: Vec<usize>,
     action_dim: usize,
     min_std: f64,
+    closed_irrelevant: bool,
 }
 
 impl Rssm {
@@ -120,7 +133,7 @@ impl Rssm {
         let stoch: Vec<usize> = active.iter().map(|&b| cfg.blocks.get(b).stoch).collect();
         let mut transitions = Vec::new();
         for (j, &b) in active.iter().enumerate() {
-            let (reads, takes_action) = READS[b];
+            let (reads, takes_action) = reads(b, cfg.closed_irrelevant);
             let z_in: usize = active.iter().zip(&stoch).filter(|(a, _)| reads.contains(a)).map(|(_, s)| s).sum();
             let input = z_in + if takes_action { action_dim } else { 0 };
             let vb = vb.pp(BLOCKS[b]);
@@ -133,7 +146,7 @@ impl Rssm {
         }
         let posterior_hidden = candle_nn::linear(deter.iter().sum::<usize>() + embed_dim, cfg.hidden, vb.pp("posterior_hidden"))?;
         let posterior_out = candle_nn::linear(cfg.hidden, 2 * stoch.iter().sum::<usize>(), vb.pp("posterior_out"))?;
-        Ok(Rssm { active, transitions, posterior_hidden, posterior_out, deter, stoch, action_dim, min_std: cfg.min_std })
+        Ok(Rssm { active, transitions, posterior_hidden, posterior_out, deter, stoch, action_dim, min_std: cfg.min_std, closed_irrelevant: cfg.closed_irrelevant })
     }
 
     /// Position of block `b` among the active ones.
@@ -183,7 +196,7 @@ impl Rssm {
         let mut hs = Vec::with_capacity(self.active.len());
         let mut priors = Vec::with_capacity(self.active.len());
         for (j, &b) in self.active.iter().enumerate() {
-            let (reads, takes_action) = READS[b];
+            let (reads, takes_action) = reads(b, self.closed_irrelevant);
             let mut inputs: Vec<&Tensor> = self.active.iter().enumerate().filter(|(_, a)| reads.contains(a)).map(|(k, _)| &prev.z[k]).collect();
             if takes_action {
                 inputs.push(prev_action);
@@ -261,8 +274,11 @@ mod tests {
     }
 
     fn setup() -> (Rssm, State, Tensor, Noise) {
-        let cfg = WorldModelConfig::default();
-        let rssm = Rssm::new(Params::new(0).builder(&Device::Cpu), &cfg, 16, 3).unwrap();
+        setup_with(&WorldModelConfig::default())
+    }
+
+    fn setup_with(cfg: &WorldModelConfig) -> (Rssm, State, Tensor, Noise) {
+        let rssm = Rssm::new(Params::new(0).builder(&Device::Cpu), cfg, 16, 3).unwrap();
         let mut noise = Noise::new(1);
         let h = rssm.deter.iter().map(|&d| noise.normal(&(2, d).into(), &Device::Cpu).unwrap()).collect();
         let z = rssm.stoch.iter().map(|&s| noise.normal(&(2, s).into(), &Device::Cpu).unwrap()).collect();
@@ -302,23 +318,36 @@ mod tests {
         rssm.prior(state, action).unwrap().1.iter().map(|d| [bits(&d.mean), bits(&d.std)].concat()).collect()
     }
 
-    #[test]
-    fn reward_relevant_priors_never_read_the_irrelevant_blocks() {
-        let (rssm, state, action, mut noise) = setup();
+    /// Perturb h and z of `blocks` at t-1: the priors of `closed` stay bit-identical, those of
+    /// `open` change.
+    fn check_reads(cfg: &WorldModelConfig, blocks: [usize; 2], closed: [usize; 2], open: &[usize]) {
+        let (rssm, state, action, mut noise) = setup_with(cfg);
         let before = prior_means(&rssm, &state, &action);
         let mut perturbed = state.clone();
-        for b in [AN, NN] {
+        for b in blocks {
             let j = rssm.slot(b).unwrap();
             perturbed.z[j] = noise.normal(perturbed.z[j].shape(), &Device::Cpu).unwrap();
             perturbed.h[j] = noise.normal(perturbed.h[j].shape(), &Device::Cpu).unwrap();
         }
         let after = prior_means(&rssm, &perturbed, &action);
-        for b in [AR, NR] {
+        for b in closed {
             assert_eq!(before[b], after[b], "prior of {} changed", BLOCKS[b]);
         }
-        for b in [AN, NN] {
+        for &b in open {
             assert_ne!(before[b], after[b], "prior of {} should read the perturbed blocks", BLOCKS[b]);
         }
+    }
+
+    #[test]
+    fn reward_relevant_priors_never_read_the_irrelevant_blocks() {
+        check_reads(&WorldModelConfig::default(), [AN, NN], [AR, NR], &[AN, NN]);
+    }
+
+    #[test]
+    fn closed_irrelevant_priors_never_read_the_relevant_blocks() {
+        let cfg = WorldModelConfig { closed_irrelevant: true, ..Default::default() };
+        check_reads(&cfg, [AR, NR], [AN, NN], &[AR, NR]);
+        check_reads(&cfg, [AN, NN], [AR, NR], &[AN, NN]);
     }
 
     #[test]
