@@ -4,12 +4,12 @@ The ridge regression `cip probe` fits (centred features, penalty lambda times th
 feature variance, lambda from 1e-5 ... 100 by 5-fold cross-validation over the fitting
 episodes, R^2 on the last 30% of the episodes), but from raw pixels instead of a latent
 block: the grayscale rows of the group's band (main cartpole rows 0-35, second cartpole rows
-37-59) in the last 3 frames, to the group's four factors, on random-action episodes of
+37-59) in the last 3 frames (or as many as the second argument says), to the group's four factors, on random-action episodes of
 `cartpole_factors`. The fit is solved in its dual form, since there are more pixels than rows.
 It bounds nothing, since a nonlinear read or a longer history can do better, but a latent
 block whose R^2 falls far below this has not kept what a linear read of 3 frames sees.
 
-    .venv/bin/python scripts/frame_readability.py [env steps, default 10000]
+    .venv/bin/python scripts/frame_readability.py [env steps, default 10000] [frames, default 3]
 """
 
 import sys
@@ -21,14 +21,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import envs_py  # noqa: E402
 
 BANDS = {"cartpole": slice(0, 36), "distractor": slice(37, 60)}
-HISTORY = 3
 
 
 LAMBDAS = 10.0 ** np.arange(-5, 3)
 FOLDS = 5
 
 
-def collect(steps: int):
+def collect(steps: int, history: int):
     """(pixels, factors) per group, and each row's episode index."""
     env = envs_py.make("cartpole_factors", seed=0)
     rng = np.random.default_rng(0)
@@ -36,7 +35,7 @@ def collect(steps: int):
     y = {g: [] for g in BANDS}
     episode, k = [], 0
     obs, _ = env.reset()
-    frames = [obs.mean(-1) / 255.0] * HISTORY
+    frames = [obs.mean(-1) / 255.0] * history
     for _ in range(steps):
         obs, _, terminated, truncated, info = env.step(int(rng.integers(2)))
         frames = frames[1:] + [obs.mean(-1) / 255.0]
@@ -46,7 +45,7 @@ def collect(steps: int):
         episode.append(k)
         if terminated or truncated:
             obs, _ = env.reset()
-            frames = [obs.mean(-1) / 255.0] * HISTORY
+            frames = [obs.mean(-1) / 255.0] * history
             k += 1
     return {g: (np.array(x[g]), np.array(y[g])) for g in BANDS}, np.array(episode)
 
@@ -83,7 +82,8 @@ def held_out_r2(x, y, episode):
 
 if __name__ == "__main__":
     steps = int(sys.argv[1]) if len(sys.argv) > 1 else 10000
-    groups, episode = collect(steps)
+    history = int(sys.argv[2]) if len(sys.argv) > 2 else 3
+    groups, episode = collect(steps, history)
     for group, (x, y) in groups.items():
         r2_ = held_out_r2(x, y, episode)
-        print(f"{group}: R^2 from {HISTORY} frames' pixels, (x, x_dot, theta, theta_dot) = {np.round(r2_, 2)}, mean {r2_.mean():.2f}")
+        print(f"{group}: R^2 from {history} frames' pixels, (x, x_dot, theta, theta_dot) = {np.round(r2_, 2)}, mean {r2_.mean():.2f}")
