@@ -4,10 +4,11 @@ The ridge regression `cip probe` fits (centred features, penalty lambda times th
 feature variance, lambda from 1e-5 ... 100 by 5-fold cross-validation over the fitting
 episodes, R^2 on the last 30% of the episodes), but from raw pixels instead of a latent
 block: the grayscale rows of the group's band (main cartpole rows 0-35, second cartpole rows
-37-59) in the last 3 frames (or as many as the second argument says), to the group's four factors, on random-action episodes of
-`cartpole_factors`. The fit is solved in its dual form, since there are more pixels than rows.
-It bounds nothing, since a nonlinear read or a longer history can do better, but a latent
-block whose R^2 falls far below this has not kept what a linear read of 3 frames sees.
+37-59) in the last 3 frames (or as many as the second argument says), to the group's four
+factors, on random-action episodes of `cartpole_factors`. The fit is solved in its dual
+form, since there are more pixels than rows. It bounds nothing, since a nonlinear read can
+do better, but a latent block whose R^2 falls far below this has not kept what a linear read
+of the frames sees.
 
     .venv/bin/python scripts/frame_readability.py [env steps, default 10000] [frames, default 3]
 """

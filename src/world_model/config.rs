@@ -100,8 +100,8 @@ pub struct WorldModelConfig {
     pub lambda_nn_read: f64,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
-    /// so nn's GRU carries no copy of s^r, and a copy in nn's posterior costs KL its prior
-    /// cannot predict.
+    /// and nn's GRU cannot carry a copy of s^r. On `cartpole_factors` nn's own z then holds
+    /// the copy instead (docs/world_model.md, Session 17).
     pub closed_irrelevant: bool,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,

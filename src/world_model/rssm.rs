@@ -107,6 +107,9 @@ impl State {
 }
 
 struct Transition {
+    /// Slots (into [`Rssm::active`]) of the z it reads at t-1, and whether it reads a_t-1.
+    reads: Vec<usize>,
+    takes_action: bool,
     input: Linear,
     gru: GruCell,
     prior_hidden: Linear,
@@ -123,7 +126,6 @@ pub struct Rssm {
     stoch: Vec<usize>,
     action_dim: usize,
     min_std: f64,
-    closed_irrelevant: bool,
 }
 
 impl Rssm {
@@ -133,11 +135,13 @@ impl Rssm {
         let stoch: Vec<usize> = active.iter().map(|&b| cfg.blocks.get(b).stoch).collect();
         let mut transitions = Vec::new();
         for (j, &b) in active.iter().enumerate() {
-            let (reads, takes_action) = reads(b, cfg.closed_irrelevant);
-            let z_in: usize = active.iter().zip(&stoch).filter(|(a, _)| reads.contains(a)).map(|(_, s)| s).sum();
-            let input = z_in + if takes_action { action_dim } else { 0 };
+            let (blocks, takes_action) = reads(b, cfg.closed_irrelevant);
+            let reads: Vec<usize> = (0..active.len()).filter(|&k| blocks.contains(&active[k])).collect();
+            let input = reads.iter().map(|&k| stoch[k]).sum::<usize>() + if takes_action { action_dim } else { 0 };
             let vb = vb.pp(BLOCKS[b]);
             transitions.push(Transition {
+                reads,
+                takes_action,
                 input: candle_nn::linear(input, cfg.hidden, vb.pp("input"))?,
                 gru: GruCell::new(vb.pp("gru"), cfg.hidden, deter[j])?,
                 prior_hidden: candle_nn::linear(deter[j], cfg.hidden, vb.pp("prior_hidden"))?,
@@ -146,7 +150,7 @@ impl Rssm {
         }
         let posterior_hidden = candle_nn::linear(deter.iter().sum::<usize>() + embed_dim, cfg.hidden, vb.pp("posterior_hidden"))?;
         let posterior_out = candle_nn::linear(cfg.hidden, 2 * stoch.iter().sum::<usize>(), vb.pp("posterior_out"))?;
-        Ok(Rssm { active, transitions, posterior_hidden, posterior_out, deter, stoch, action_dim, min_std: cfg.min_std, closed_irrelevant: cfg.closed_irrelevant })
+        Ok(Rssm { active, transitions, posterior_hidden, posterior_out, deter, stoch, action_dim, min_std: cfg.min_std })
     }
 
     /// Position of block `b` among the active ones.
@@ -195,13 +199,11 @@ impl Rssm {
     pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
         let mut hs = Vec::with_capacity(self.active.len());
         let mut priors = Vec::with_capacity(self.active.len());
-        for (j, &b) in self.active.iter().enumerate() {
-            let (reads, takes_action) = reads(b, self.closed_irrelevant);
-            let mut inputs: Vec<&Tensor> = self.active.iter().enumerate().filter(|(_, a)| reads.contains(a)).map(|(k, _)| &prev.z[k]).collect();
-            if takes_action {
+        for (j, t) in self.transitions.iter().enumerate() {
+            let mut inputs: Vec<&Tensor> = t.reads.iter().map(|&k| &prev.z[k]).collect();
+            if t.takes_action {
                 inputs.push(prev_action);
             }
-            let t = &self.transitions[j];
             let x = t.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
             let h = t.gru.step(&x, &prev.h[j])?;
             let raw = t.prior_out.forward(&t.prior_hidden.forward(&h)?.elu(1.0)?)?;
