@@ -158,3 +158,21 @@ fn a_non_finite_loss_skips_the_update_and_repeated_ones_stop_the_run() {
     assert_eq!(fresh.step(&batch(&replay, 1), &mut noise).unwrap().0["skipped"], 0.0);
     assert_eq!(fresh.non_finite, 0);
 }
+
+#[test]
+fn the_nn_penalties_push_s_r_only_with_both_sides() {
+    let replay = dataset(3);
+    let b = batch(&replay, 4);
+    // The gradient of the s^r features that corr^2 and the read score, on ar's transition.
+    let ar_gradient = |both_sides: bool| -> f32 {
+        let cfg = WorldModelConfig { nn_sr_both_sides: both_sides, ..small_config() };
+        let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+        let (_, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+        let (nn, sr) = learner.model.nn_and_sr_features(&rollout).unwrap().unwrap();
+        assert_eq!((nn.dim(1).unwrap(), sr.dim(1).unwrap()), (16 + 4, 2 * (16 + 4)));
+        let grads = sr.sum_all().unwrap().backward().unwrap();
+        learner.params.vars().into_iter().filter(|(name, _)| name.contains(".ar.gru")).map(|(_, v)| grads.get(&v).map_or(0.0, |g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum()
+    };
+    assert_eq!(ar_gradient(false), 0.0);
+    assert!(ar_gradient(true) > 0.0);
+}

@@ -98,6 +98,12 @@ pub struct WorldModelConfig {
     /// it finds a copy of s^r along a few directions of nn and of s^r, which
     /// `lambda_nn_sr`'s mean over all column pairs dilutes.
     pub lambda_nn_read: f64,
+    /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
+    /// default: s^r enters them detached). Content the two sides share then leaves the side
+    /// with less reason to hold it: the main cartpole leaves nn, which nothing else asks to
+    /// keep it, and the second cartpole leaves ar, where nothing asks for it either, instead
+    /// of nn yielding both.
+    pub nn_sr_both_sides: bool,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
     /// and nn's GRU cannot carry a copy of s^r. On `cartpole_factors` nn's own z then holds
@@ -137,6 +143,7 @@ impl Default for WorldModelConfig {
             lambda_r: 0.1,
             lambda_nn_sr: 0.0,
             lambda_nn_read: 0.0,
+            nn_sr_both_sides: false,
             closed_irrelevant: false,
             min_std: 0.1,
             continuation: false,

@@ -144,16 +144,16 @@ impl WorldModel {
     }
 
     /// The posterior features [h, mean z] of nn and of s^r over steps t >= 1 of a rollout,
-    /// s^r detached (only nn is pushed to drop what it shares with s^r); None if nn is off
-    /// or the rollout has one step.
+    /// s^r detached unless `nn_sr_both_sides` (then both are pushed to drop what they
+    /// share); None if nn is off or the rollout has one step.
     pub fn nn_and_sr_features(&self, rollout: &Rollout) -> Result<Option<(Tensor, Tensor)>> {
         if rollout.states.len() < 2 {
             return Ok(None);
         }
         let (later, posteriors) = (&rollout.states[1..], &rollout.posteriors[1..]);
         let Some(nn) = self.posterior_features(later, posteriors, &[NN])? else { return Ok(None) };
-        let sr = self.posterior_features(later, posteriors, REWARD_RELEVANT)?.expect("ar is always on").detach();
-        Ok(Some((nn, sr)))
+        let sr = self.posterior_features(later, posteriors, REWARD_RELEVANT)?.expect("ar is always on");
+        Ok(Some((nn, if self.cfg.nn_sr_both_sides { sr } else { sr.detach() })))
     }
 
     /// Filter frames (B, T, H, W, C) and the actions that led to them (B, T, A): the
