@@ -52,6 +52,9 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("probe.json")).unwrap()).unwrap();
     assert!(report["r2"]["ar"]["cartpole"].is_number() && report["r2"]["ar.z"]["cartpole"].is_number() && dir.join("plots/probe.png").exists());
     assert_eq!(report["r2_per_variable"]["ar"]["cartpole"].as_array().map(Vec::len), Some(4), "x, x_dot, theta, theta_dot");
+    let reliance = &report["decoder_reliance"]["ar"];
+    assert!(reliance["total"].as_f64().is_some_and(|t| t.is_finite() && t >= 0.0) && reliance["rows"].as_array().map(Vec::len) == Some(64), "{reliance}");
+    assert!(dir.join("plots/probe_reliance.png").exists());
     std::fs::remove_dir_all(dir).ok();
 }
 

@@ -1,7 +1,9 @@
 //! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
 //! episodes, regress every ground-truth factor group on every block ([h, z], and z alone as
 //! `<block>.z`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
-//! frames beside the full reconstruction and each block's.
+//! frames beside the full reconstruction and each block's; and where the decoder draws each
+//! block from ([`crate::world_model::reliance`]: `decoder_reliance` in `probe.json`,
+//! `plots/probe_reliance.png`).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -21,6 +23,8 @@ use crate::train::plots;
 use crate::world_model::config::BLOCKS;
 use crate::world_model::learner::WorldModelLearner;
 use crate::world_model::probe::{r2_table, R2Table};
+use crate::world_model::reliance::decoder_reliance;
+use crate::world_model::rssm::State;
 
 /// The resolved config of a run directory.
 pub fn run_config(run: &Path) -> Result<Config> {
@@ -85,6 +89,7 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
     let (mut features, mut factors) = (BTreeMap::<String, Vec<Vec<f64>>>::new(), BTreeMap::<String, Vec<Vec<f64>>>::new());
     let (mut episode, mut is_train) = (Vec::new(), Vec::new());
     let mut recon_rows: Option<Vec<Vec<RgbImage>>> = None;
+    let (mut swap_states, mut swap_rows) = (Vec::new(), 0);
     for (k, ep) in eps.iter().enumerate() {
         let len = ep.factors.len();
         let obs = Tensor::from_vec(ep.frames.clone(), [1, len].iter().chain(&spec.obs_shape).copied().collect::<Vec<_>>(), &Device::Cpu)?;
@@ -104,6 +109,10 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
             for (g, v) in f {
                 factors.entry(g.clone()).or_default().push(v.iter().map(|&v| v as f64).collect());
             }
+        }
+        if swap_rows < RELIANCE_ROWS {
+            swap_states.push(State::cat(&rollout.states)?);
+            swap_rows += len;
         }
         episode.extend(std::iter::repeat_n(k, len));
         is_train.extend(std::iter::repeat_n(k < eps.len() * 7 / 10, len));
@@ -131,12 +140,41 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
     if let Some(rows) = recon_rows {
         plots::frame_grid(&plots_dir.join("probe_recon.png"), &rows)?;
     }
+    let reliance = reliance_maps(model, &swap_states, &plots_dir)?;
     let means: BTreeMap<&String, BTreeMap<&String, f64>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, r.mean)).collect())).collect();
     let per_variable: BTreeMap<&String, BTreeMap<&String, &Vec<Option<f64>>>> = table.iter().map(|(b, row)| (b, row.iter().map(|(g, r)| (g, &r.per_variable)).collect())).collect();
-    let out = json!({"task": spec.task, "episodes": eps.len(), "steps": is_train.len(), "r2": means, "r2_per_variable": per_variable});
+    let out = json!({"task": spec.task, "episodes": eps.len(), "steps": is_train.len(), "r2": means, "r2_per_variable": per_variable, "decoder_reliance": reliance});
     std::fs::write(run.join("probe.json"), serde_json::to_string_pretty(&out).map_err(|e| Error::Msg(e.to_string()))?).map_err(|e| Error::io(run, e))?;
-    println!("wrote {}, {} and {}", run.join("probe.json").display(), plots_dir.join("probe.png").display(), plots_dir.join("probe_recon.png").display());
+    println!("wrote {}, and probe.png, probe_recon.png and probe_reliance.png in {}", run.join("probe.json").display(), plots_dir.display());
     Ok(table)
+}
+
+/// Frames the decoder-reliance maps average over (from the first episodes).
+const RELIANCE_ROWS: usize = 512;
+
+/// The decoder-reliance map of every block on the stacked `states`, each row swapped with
+/// the row half the set away (mostly another episode's): printed as totals, drawn to
+/// `plots/probe_reliance.png` (one grey map per block, all on the largest map's scale), and
+/// returned for `probe.json` as each block's total and its per-row sums (top to bottom).
+fn reliance_maps(model: &crate::world_model::model::WorldModel, states: &[State], plots_dir: &Path) -> Result<serde_json::Value> {
+    let state = State::cat(states)?;
+    let n = state.h[0].dim(0)? as u32;
+    let partner = Tensor::new((0..n).map(|i| (i + n / 2) % n).collect::<Vec<u32>>().as_slice(), &Device::Cpu)?;
+    let maps = decoder_reliance(model, &state, &partner)?;
+    let largest = maps.iter().map(|(_, m)| m.max_all()?.to_scalar::<f32>()).collect::<candle_core::Result<Vec<_>>>()?.into_iter().fold(1e-12f32, f32::max);
+    let mut images = Vec::new();
+    let mut out = serde_json::Map::new();
+    print!("decoder reliance (squared change of the reconstruction, summed over pixels, when the block is swapped):");
+    for (b, map) in &maps {
+        let total = map.sum_all()?.to_scalar::<f32>()?;
+        print!(" {} {total:.2}", BLOCKS[*b]);
+        out.insert(BLOCKS[*b].to_string(), json!({"total": total, "rows": map.sum(1)?.to_vec1::<f32>()?}));
+        let grey = ((map / largest as f64)? - 0.5)?.unsqueeze(0)?.repeat((3, 1, 1))?.unsqueeze(0)?;
+        images.extend(plots::to_images(&grey)?);
+    }
+    println!();
+    plots::frame_grid(&plots_dir.join("probe_reliance.png"), &[images])?;
+    Ok(serde_json::Value::Object(out))
 }
 
 fn print_table(table: &R2Table) {

@@ -5,4 +5,5 @@ pub mod learner;
 pub mod mi;
 pub mod model;
 pub mod probe;
+pub mod reliance;
 pub mod rssm;
