@@ -99,10 +99,11 @@ pub struct WorldModelConfig {
     /// `lambda_nn_sr`'s mean over all column pairs dilutes.
     pub lambda_nn_read: f64,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
-    /// default: s^r enters them detached). Content the two sides share then leaves the side
-    /// with less reason to hold it: the main cartpole leaves nn, which nothing else asks to
-    /// keep it, and the second cartpole leaves ar, where nothing asks for it either, instead
-    /// of nn yielding both.
+    /// default: s^r enters them detached), so that shared content may leave ar as well as
+    /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
+    /// but the probe still read the main cartpole from nn at 0.73: s^r can lower a linear
+    /// read by re-encoding what it shares, without either side giving it up
+    /// (docs/world_model.md, Session 18).
     pub nn_sr_both_sides: bool,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
