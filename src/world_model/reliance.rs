@@ -15,7 +15,7 @@ use super::rssm::State;
 /// in row i of `state` is replaced by row `partner[i]`'s, averaged over rows and channels:
 /// an (H, W) map, in [`super::rssm::Rssm::active`] order.
 pub fn decoder_reliance(model: &WorldModel, state: &State, partner: &Tensor) -> Result<Vec<(usize, Tensor)>> {
-    let parts: Vec<Tensor> = state.h.iter().zip(&state.z).map(|(h, z)| Tensor::cat(&[h, z], D::Minus1)).collect::<Result<_>>()?;
+    let parts: Vec<Tensor> = model.rssm.active.iter().map(|&b| Ok(model.rssm.feature(state, &[b])?.expect("an active block"))).collect::<Result<_>>()?;
     let decode = |parts: &[Tensor]| model.decoder.forward(&Tensor::cat(parts, D::Minus1)?);
     let base = decode(&parts)?;
     model
