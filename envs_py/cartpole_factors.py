@@ -1,7 +1,8 @@
 """``cartpole_factors``: CartPole with one distractor per latent category (DESIGN 4.4).
 
 Discrete actions {0: push left, 1: push right}, the classic CartPole dynamics (Barto, Sutton
-and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own code: no GL.
+and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own code, with each pixel
+shaded by the share of it a shape covers: no GL.
 
 What the frame shows, one thing per latent block:
 
@@ -80,20 +81,51 @@ class _Cartpole:
         return bool(abs(x) > X_LIMIT or abs(theta) > THETA_LIMIT)
 
 
+# The cart's cover of each pixel is exact; the pole's is sampled on a SUPERSAMPLE x
+# SUPERSAMPLE grid. A shape drawn a fraction of a pixel further along changes the pixels at
+# its edges. Drawn at whole pixels (until session 19), the second cart (9 px per unit) moved
+# in the frame only in steps of 0.11 units.
+SUPERSAMPLE = 8
+
+
+def _cover(rows: np.ndarray, cols: np.ndarray, inside) -> np.ndarray:
+    """The fraction of each pixel of `rows` x `cols` inside the shape `inside(row, col)`,
+    which takes continuous coordinates (pixel (r, c) spans [r, r + 1) x [c, c + 1))."""
+    sub = (np.arange(SUPERSAMPLE) + 0.5) / SUPERSAMPLE
+    r = (rows[:, None] + sub).reshape(-1, 1)
+    c = (cols[:, None] + sub).reshape(1, -1)
+    return inside(r, c).reshape(len(rows), SUPERSAMPLE, len(cols), SUPERSAMPLE).mean(axis=(1, 3))
+
+
 def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, drawn: float, colour, pole_colour) -> None:
-    """Cart as a box on a rail, pole as a 3-pixel line, inside rows [top, top + height)."""
+    """Cart as a box on a rail, pole as a 3-pixel-wide segment, inside rows [top, top + height),
+    each blended over what is there by the share of the pixel it covers."""
     x, _, theta, _ = state
-    cx = int(round(SIZE / 2 + x * scale))
+    centre = SIZE / 2 + 0.5 + x * scale
     rail = top + height - 3
     img[rail, :] = (110, 110, 110)
     cart_w, cart_h = max(3, int(scale * 0.5)), max(2, int(scale * 0.3))
-    img[max(rail - cart_h, 0):rail, max(cx - cart_w // 2, 0):max(min(cx + cart_w // 2 + 1, SIZE), 0)] = colour
-    pole = 2 * HALF_LENGTH * scale * drawn
-    for s in np.linspace(0.0, 1.0, 2 * int(pole) + 1):
-        px = int(round(cx + s * pole * np.sin(theta)))
-        py = int(round(rail - cart_h - s * pole * np.cos(theta)))
-        if top <= py < top + height:
-            img[py, max(px - 1, 0):max(min(px + 2, SIZE), 0)] = pole_colour
+    half_w = cart_w // 2 + 0.5
+    base = np.array([rail - cart_h + 0.5, centre])
+    pole = np.array([-np.cos(theta), np.sin(theta)]) * 2 * HALF_LENGTH * scale * drawn
+
+    def stick(r, c):
+        dr, dc = r - base[0], c - base[1]
+        t = np.clip((dr * pole[0] + dc * pole[1]) / (pole @ pole), 0.0, 1.0)
+        return (dr - t * pole[0]) ** 2 + (dc - t * pole[1]) ** 2 <= 1.5**2
+
+    rows, cols = np.arange(top, top + height), np.arange(SIZE)
+    cart = ((rows >= rail - cart_h) & (rows < rail))[:, None] * np.clip(np.minimum(cols + 1, centre + half_w) - np.maximum(cols, centre - half_w), 0.0, 1.0)
+    band = img[top:top + height].astype(np.float32)
+    # The pole's cover, sampled only in the columns its segment (3 px wide) can reach.
+    reach = int(np.floor(min(base[1], base[1] + pole[1]) - 2)), int(np.ceil(max(base[1], base[1] + pole[1]) + 2))
+    near = np.arange(max(reach[0], 0), min(reach[1], SIZE))
+    stick_cover = np.zeros((height, SIZE))
+    stick_cover[:, near] = _cover(rows, near, stick)
+    for cover, col in ((cart, colour), (stick_cover, pole_colour)):
+        cover = cover[..., None]
+        band = band * (1.0 - cover) + np.asarray(col, np.float32) * cover
+    img[top:top + height] = np.round(band).astype(np.uint8)
 
 
 class CartpoleFactors:
