@@ -11,6 +11,14 @@ pub const NR: usize = 1;
 pub const AN: usize = 2;
 pub const NN: usize = 3;
 
+/// How the canonical read of s^r from nn is scored (`world_model.nn_read_score`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadScore {
+    MeanR2,
+    GaussianMi,
+}
+
 /// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -98,6 +106,14 @@ pub struct WorldModelConfig {
     /// it finds a copy of s^r along a few directions of nn and of s^r, which
     /// `lambda_nn_sr`'s mean over all column pairs dilutes.
     pub lambda_nn_read: f64,
+    /// What `lambda_nn_read` weighs: `"mean_r2"` (the default), the mean squared canonical
+    /// correlation of the top pairs, or `"gaussian_mi"`, -1/2 sum_k log(1 - rho_k^2) over
+    /// them: the mutual information of jointly Gaussian variables with those canonical
+    /// correlations. The MI's gradient in a pair, rho / (1 - rho^2), grows without bound as
+    /// the pair nears a copy, where the mean's, 2 rho / K, stays flat; with the mean at lambda
+    /// 10 the read fell to about 0.5 and the probe still read the main cartpole from nn at
+    /// 0.64-0.72 (docs/world_model.md, Session 18).
+    pub nn_read_score: ReadScore,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
     /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
@@ -144,6 +160,7 @@ impl Default for WorldModelConfig {
             lambda_r: 0.1,
             lambda_nn_sr: 0.0,
             lambda_nn_read: 0.0,
+            nn_read_score: ReadScore::MeanR2,
             nn_sr_both_sides: false,
             closed_irrelevant: false,
             min_std: 0.1,

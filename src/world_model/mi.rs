@@ -200,6 +200,9 @@ impl LinearRead {
     const RIDGE: f64 = 1e-3;
     /// How many canonical pairs the penalty averages over.
     pub const TOP: usize = 8;
+    /// The cap on each squared canonical correlation in [`LinearRead::gaussian_mi`]: at most
+    /// 2.3 nats a pair.
+    const MAX_SQUARED_CORRELATION: f64 = 0.99;
     /// Subspace iterations per solve, each started from the last solve's directions.
     const ITERATIONS: usize = 5;
 
@@ -255,15 +258,29 @@ impl LinearRead {
         Ok(())
     }
 
-    /// How much of y the read explains on this batch: corr(x W b_k, y b_k)^2 for each of the
-    /// [`LinearRead::TOP`] canonical directions b_k, W and B held fixed so that the gradient
-    /// reaches x alone, averaged. Where the read is the least-squares one each term is a
-    /// squared canonical correlation, about 1 / N for independent x and y; 0 before the
+    /// The canonical correlations on this batch: corr(x W b_k, y b_k) for each of the
+    /// [`LinearRead::TOP`] canonical directions b_k, (K,), W and B held fixed so that the
+    /// gradient reaches x alone. Where the read is the least-squares one these are the
+    /// canonical correlations, each about 1 / sqrt(N) for independent x and y; 0 before the
     /// first [`LinearRead::observe`].
-    pub fn r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    pub fn correlations(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let n = x.dim(0)? as f64;
         let (read, target) = (x.matmul(&self.weight)?.matmul(&self.directions)?, y.matmul(&self.directions)?);
-        ((standardised(&read)? * standardised(&target)?)?.sum(0)? / n)?.sqr()?.mean_all()
+        (standardised(&read)? * standardised(&target)?)?.sum(0)? / n
+    }
+
+    /// How much of y the read explains on this batch: the mean of the squared
+    /// [`LinearRead::correlations`].
+    pub fn r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        self.correlations(x, y)?.sqr()?.mean_all()
+    }
+
+    /// The Gaussian mutual information of the read's canonical pairs on this batch,
+    /// -1/2 sum_k log(1 - rho_k^2) in nats, with rho_k^2 capped at
+    /// [`LinearRead::MAX_SQUARED_CORRELATION`] so that an exact copy costs a finite amount.
+    pub fn gaussian_mi(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let r2 = self.correlations(x, y)?.sqr()?.clamp(0.0, Self::MAX_SQUARED_CORRELATION)?;
+        r2.affine(-1.0, 1.0)?.log()?.sum_all()? * -0.5
     }
 }
 
@@ -406,6 +423,30 @@ mod tests {
         let xv = candle_core::Var::from_tensor(&x).unwrap();
         let g = read.r2(xv.as_tensor(), &y).unwrap().backward().unwrap();
         assert!(g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    }
+
+    #[test]
+    fn the_gaussian_mi_of_the_read_is_the_closed_form_and_caps_a_copy() {
+        // y_0 = sum of x's 4 columns + noise of std sigma, y_1 independent: jointly Gaussian
+        // with one canonical correlation rho^2 = 4 / (4 + sigma^2), so I(x; y) = -1/2
+        // log(1 - rho^2). With sigma = 1 that is 0.805 nats; an exact copy (sigma = 0) is
+        // capped at -1/2 log(0.01) = 2.303.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+        for (sigma, expected) in [(1.0f32, -0.5 * (0.2f64).ln()), (0.0, -0.5 * (0.01f64).ln())] {
+            let params = Params::new(8);
+            let read = LinearRead::new(params.builder(&Device::Cpu), 4, 2, 0.9).unwrap();
+            for _ in 0..30 {
+                let (x, y) = linear_pair(256, sigma, &mut rng);
+                read.observe(&x, &y).unwrap();
+            }
+            let (x, y) = linear_pair(4096, sigma, &mut rng);
+            let mi = read.gaussian_mi(&x, &y).unwrap().to_scalar::<f32>().unwrap() as f64;
+            assert!((mi - expected).abs() < 0.03, "sigma {sigma}: {mi} vs {expected}");
+            let xv = candle_core::Var::from_tensor(&x).unwrap();
+            let g = read.gaussian_mi(xv.as_tensor(), &y).unwrap().backward().unwrap();
+            let g = g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(g.is_finite(), "sigma {sigma}: gradient {g}");
+        }
     }
 
     #[test]

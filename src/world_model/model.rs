@@ -4,14 +4,15 @@
 //!   + lambda_a (-I(a_t-1; z_ar, z_an | s_t-1) + I(a_t-1; z_nr, z_nn | s_t-1))
 //!   + lambda_r (-I(r_t; z_ar, z_nr) + I(r_t; z_an, z_nn | s^r_t))
 //!   + lambda_nn_sr corr^2(nn; s^r)            (off by default; not in DESIGN 3.4),
-//!   + lambda_nn_read R^2(s^r | linear read of nn)   (the same),
+//!   + lambda_nn_read R^2(s^r | linear read of nn)   (the same; or its Gaussian MI),
 //!
 //! the maximised terms by Barber-Agakov, the minimised ones by CLUB with negatives drawn
 //! from q(y | condition), clamped at zero ([`super::mi::club_penalty`]); corr^2 is the mean
 //! squared cross-correlation of the posterior features [h, mean z] of nn and of s^r
 //! ([`super::mi::squared_cross_correlation`]), and R^2 how much of s^r's features a linear
 //! read of nn's explains, as the mean squared correlation of their top 8 canonical pairs
-//! ([`super::mi::LinearRead::r2`]).
+//! ([`super::mi::LinearRead::r2`]), or with `nn_read_score = "gaussian_mi"` as
+//! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]).
 //! The conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -20,7 +21,7 @@ use std::collections::BTreeMap;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use super::config::{WorldModelConfig, AN, AR, BLOCKS, NN, NR};
+use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
 use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
@@ -259,8 +260,16 @@ impl WorldModel {
                     total = (total + (value * self.cfg.lambda_nn_sr)?)?;
                 }
                 if let Some(read) = &est.nn_read {
-                    let value = read.r2(&nn, &sr)?;
-                    m.insert("nn_read_sr".into(), value.to_scalar()?);
+                    let r2 = read.r2(&nn, &sr)?;
+                    m.insert("nn_read_sr".into(), r2.to_scalar()?);
+                    let value = match self.cfg.nn_read_score {
+                        ReadScore::MeanR2 => r2,
+                        ReadScore::GaussianMi => {
+                            let mi = read.gaussian_mi(&nn, &sr)?;
+                            m.insert("nn_read_mi".into(), mi.to_scalar()?);
+                            mi
+                        }
+                    };
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;
                 }
             }
