@@ -1,16 +1,18 @@
 """How well the second cartpole's state can be read from what the frames show of it.
 
-The frame draws the second cart and pole at integer pixels, so its state reaches the model
-only through the drawn cart column, pole-tip column and pole-tip height. This script reads
-the four state variables from those three integers over the last k frames of the current
+The frame shows the second cartpole's state only through where it draws the cart and the
+pole: the cart's column and the pole tip's column and height. This script reads the four
+state variables from those three positions over the last k frames of the current
 episode (zeros and an absent-flag before the episode start), on random-action episodes of
 `cartpole_factors`, two ways: a ridge read of the integers themselves (a linear filter),
-and a ridge read of random ReLU features of them as well (a nonlinear one). The penalty is
+and a ridge read of random ReLU features of them as well (a nonlinear one). The positions
+are exact, as the frame's shading by pixel cover shows them to a small fraction of a pixel;
+until session 19 the frame drew them rounded to whole pixels, and `--rounded` reads them so. The penalty is
 chosen on the last fifth of the fitting episodes, and R^2 is scored on the last 30% of
 the episodes, as `cip probe` splits them. A latent block read linearly by the probe can beat
 the linear row only if its state is a nonlinear filter of the frames.
 
-    .venv/bin/python scripts/distractor_ceiling.py [env steps, default 40000] [frames, default 8] [features, default 2000]
+    .venv/bin/python scripts/distractor_ceiling.py [--rounded] [env steps, default 40000] [frames, default 8] [features, default 2000]
 """
 
 import sys
@@ -25,12 +27,17 @@ SCALE = 9.0  # the second cartpole's pixels per unit (cartpole_factors._draw)
 LAMBDAS = 10.0 ** np.arange(-6, 1)
 
 
+ROUNDED = "--rounded" in sys.argv
+
+
 def drawn(state):
-    """The integers the frame shows: cart column, pole-tip column, pole-tip height."""
+    """Where the frame draws the cart and pole: cart column, pole-tip column, pole-tip height
+    (in pixels from the middle, the rail and the upright tip), rounded with `--rounded`."""
     x, _, theta, _ = state
-    cx = int(round(SIZE / 2 + x * SCALE))
     pole = 2 * HALF_LENGTH * SCALE * DISTRACTOR_POLE
-    return [cx - SIZE // 2, int(round(cx + pole * np.sin(theta))) - SIZE // 2, int(round(pole * np.cos(theta))) - int(pole)]
+    at = (lambda v: float(round(v))) if ROUNDED else float
+    cx = at(SIZE / 2 + x * SCALE)
+    return [cx - SIZE // 2, at(cx + pole * np.sin(theta)) - SIZE // 2, at(pole * np.cos(theta)) - int(pole)]
 
 
 def collect(steps, frames):
@@ -68,13 +75,14 @@ def ridge_r2(x, y, fit, score):
 
 
 def main():
-    steps, frames, features = (int(a) for a in (sys.argv[1:] + ["40000", "8", "2000"][len(sys.argv) - 1:])[:3])
+    args = [a for a in sys.argv[1:] if a != "--rounded"]
+    steps, frames, features = (int(a) for a in (args + ["40000", "8", "2000"][len(args):])[:3])
     x, y, episodes = collect(steps, frames)
     fit = episodes < 0.7 * episodes.max()
     rng = np.random.default_rng(1)
     xs = (x - x[fit].mean(0)) / (x[fit].std(0) + 1e-9)
     relu = np.maximum(xs @ rng.standard_normal((x.shape[1], features)) / np.sqrt(x.shape[1]) + rng.uniform(-1, 1, features), 0)
-    print(f"{steps} steps, last {frames} frames; R^2 of x, x_dot, theta, theta_dot, and their mean")
+    print(f"{steps} steps, last {frames} frames, {'rounded' if ROUNDED else 'exact'} positions; R^2 of x, x_dot, theta, theta_dot, and their mean")
     for name, feats in [("linear", x), (f"{features} random ReLU features", np.hstack([relu, xs]))]:
         r = ridge_r2(feats, y, fit, ~fit)
         print(f"  {name:<28} {np.round(r, 3)}  mean {r.mean():.3f}")
