@@ -1,8 +1,9 @@
 """``cartpole_factors``: CartPole with one distractor per latent category (DESIGN 4.4).
 
 Discrete actions {0: push left, 1: push right}, the classic CartPole dynamics (Barto, Sutton
-and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own code, with each pixel
-shaded by the share of it a shape covers: no GL.
+and Anderson 1983, with gymnasium's constants), drawn to 64x64 RGB by our own code: no GL.
+Carts and poles are drawn at whole pixels, or with ``shading="cover"`` shaded by the share of
+each pixel they cover.
 
 What the frame shows, one thing per latent block:
 
@@ -49,6 +50,9 @@ OPTIONS = {
     "max_steps": Option(500, check=positive_int()),
     # Physics steps per agent step; rewards add up over them, and max_steps counts physics steps.
     "action_repeat": Option(1, check=positive_int()),
+    # How carts and poles are drawn: at whole pixels, or shaded by the share of each pixel
+    # they cover, which shows sub-pixel motion (docs/environments.md).
+    "shading": Option("pixel", ("pixel", "cover")),
     # For fault-tolerance tests: raise RuntimeError at this step of every episode (0: never).
     "fault_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
     "seed": Option(None),
@@ -81,10 +85,10 @@ class _Cartpole:
         return bool(abs(x) > X_LIMIT or abs(theta) > THETA_LIMIT)
 
 
-# The cart's cover of each pixel is exact; the pole's is sampled on a SUPERSAMPLE x
-# SUPERSAMPLE grid. A shape drawn a fraction of a pixel further along changes the pixels at
-# its edges. Drawn at whole pixels (until session 19), the second cart (9 px per unit) moved
-# in the frame only in steps of 0.11 units.
+# With `shading="cover"` the cart's cover of each pixel is exact and the pole's is sampled on a
+# SUPERSAMPLE x SUPERSAMPLE grid, so a shape drawn a fraction of a pixel further along changes
+# the pixels at its edges. Drawn at whole pixels (the default), the second cart (9 px per
+# unit) moves in the frame in steps of 0.11 units.
 SUPERSAMPLE = 8
 
 
@@ -97,9 +101,9 @@ def _cover(rows: np.ndarray, cols: np.ndarray, inside) -> np.ndarray:
     return inside(r, c).reshape(len(rows), SUPERSAMPLE, len(cols), SUPERSAMPLE).mean(axis=(1, 3))
 
 
-def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, drawn: float, colour, pole_colour) -> None:
+def _draw_cartpole_cover(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, drawn: float, colour, pole_colour) -> None:
     """Cart as a box on a rail, pole as a 3-pixel-wide segment, inside rows [top, top + height),
-    each blended over what is there by the share of the pixel it covers."""
+    each blended over what is there by the share of the pixel it covers (`shading="cover"`)."""
     x, _, theta, _ = state
     centre = SIZE / 2 + 0.5 + x * scale
     rail = top + height - 3
@@ -128,6 +132,26 @@ def _draw_cartpole(img: np.ndarray, state: np.ndarray, top: int, height: int, sc
     img[top:top + height] = np.round(band).astype(np.uint8)
 
 
+def _draw_cartpole_pixels(img: np.ndarray, state: np.ndarray, top: int, height: int, scale: float, drawn: float, colour, pole_colour) -> None:
+    """Cart as a box on a rail, pole as a 3-pixel line, inside rows [top, top + height), each
+    at whole pixels (`shading="pixel"`)."""
+    x, _, theta, _ = state
+    cx = int(round(SIZE / 2 + x * scale))
+    rail = top + height - 3
+    img[rail, :] = (110, 110, 110)
+    cart_w, cart_h = max(3, int(scale * 0.5)), max(2, int(scale * 0.3))
+    img[max(rail - cart_h, 0):rail, max(cx - cart_w // 2, 0):max(min(cx + cart_w // 2 + 1, SIZE), 0)] = colour
+    pole = 2 * HALF_LENGTH * scale * drawn
+    for s in np.linspace(0.0, 1.0, 2 * int(pole) + 1):
+        px = int(round(cx + s * pole * np.sin(theta)))
+        py = int(round(rail - cart_h - s * pole * np.cos(theta)))
+        if top <= py < top + height:
+            img[py, max(px - 1, 0):max(min(px + 2, SIZE), 0)] = pole_colour
+
+
+DRAW = {"pixel": _draw_cartpole_pixels, "cover": _draw_cartpole_cover}
+
+
 class CartpoleFactors:
     """The environment; see the module docstring."""
 
@@ -150,8 +174,9 @@ class CartpoleFactors:
         img = np.zeros((SIZE, SIZE, 3), dtype=np.uint8)
         if self.player is not None:
             img[:] = self.player.current() // 2
-        _draw_cartpole(img, self.main.state, 0, 36, 12.0, MAIN_POLE, (80, 140, 255), (235, 200, 60))
-        _draw_cartpole(img, self.other.state, 37, 23, 9.0, DISTRACTOR_POLE, (200, 90, 220), (240, 140, 250))
+        draw = DRAW[self.opts["shading"]]
+        draw(img, self.main.state, 0, 36, 12.0, MAIN_POLE, (80, 140, 255), (235, 200, 60))
+        draw(img, self.other.state, 37, 23, 9.0, DISTRACTOR_POLE, (200, 90, 220), (240, 140, 250))
         img[1:7, SIZE - 7:SIZE - 1] = LIGHT_COLOURS[self.light]
         img[SIZE - 4:SIZE - 1, 1:SIZE - 1] = (40, 40, 40)
         img[SIZE - 4:SIZE - 1, 1:1 + int(round(self.gauge * (SIZE - 2)))] = (250, 250, 250)

@@ -6,8 +6,8 @@ state variables from those three positions over the last k frames of the current
 episode (zeros and an absent-flag before the episode start), on random-action episodes of
 `cartpole_factors`, two ways: a ridge read of the integers themselves (a linear filter),
 and a ridge read of random ReLU features of them as well (a nonlinear one). The positions
-are exact, as the frame's shading by pixel cover shows them to a small fraction of a pixel;
-until session 19 the frame drew them rounded to whole pixels, and `--rounded` reads them so. The penalty is
+are exact, as the frame shows them to a small fraction of a pixel with `shading="cover"`;
+`--rounded` reads them rounded to whole pixels, as the default frame draws them. The penalty is
 chosen on the last fifth of the fitting episodes, and R^2 is scored on the last 30% of
 the episodes, as `cip probe` splits them. A latent block read linearly by the probe can beat
 the linear row only if its state is a nonlinear filter of the frames.

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import envs_py
-from envs_py.cartpole_factors import LIGHT_COLOURS, _draw_cartpole
+from envs_py.cartpole_factors import LIGHT_COLOURS, _draw_cartpole_cover, _draw_cartpole_pixels
 from envs_py.videos import VideoError
 
 STATE_TASKS = ["dmc_state/cartpole_swingup", "gym/Hopper-v5", "metaworld/reach", "metaworld_sparse/reach"]
@@ -113,14 +113,14 @@ def test_cartpole_light_follows_action():
         assert info["factors"]["light"][0] == a
 
 
-def test_cartpole_is_drawn_at_sub_pixel_positions():
-    """Each pixel is shaded by the share of it a shape covers, so the second cart's drawn
-    centre of mass follows x by 9 px per unit within a hundredth of a pixel, far below the
-    whole pixel (0.11 units) that rounding the cart to a column allowed, and a tilt of a
+def test_cartpole_shaded_by_cover_is_drawn_at_sub_pixel_positions():
+    """With shading="cover" each pixel is shaded by the share of it a shape covers, so the
+    second cart's drawn centre of mass follows x by 9 px per unit within a hundredth of a
+    pixel, far below the whole pixel (0.11 units) that the default allows, and a tilt of a
     tenth of a degree changes the pole's pixels."""
-    def draw(x, theta=0.0):
+    def draw(x, theta=0.0, how=_draw_cartpole_cover):
         img = np.zeros((64, 64, 3), np.uint8)
-        _draw_cartpole(img, np.array([x, 0.0, theta, 0.0]), 37, 23, 9.0, 1.6, (200, 90, 220), (240, 140, 250))
+        how(img, np.array([x, 0.0, theta, 0.0]), 37, 23, 9.0, 1.6, (200, 90, 220), (240, 140, 250))
         return img
 
     def cart_centre(x):
@@ -130,6 +130,9 @@ def test_cartpole_is_drawn_at_sub_pixel_positions():
     for x in [0.003, 0.01, 0.037, -0.05, 0.5]:
         assert cart_centre(x) - cart_centre(0.0) == pytest.approx(9.0 * x, abs=0.01)
     assert not np.array_equal(draw(0.0, 0.0), draw(0.0, np.radians(0.1)))
+    assert np.array_equal(draw(0.0, 0.0, _draw_cartpole_pixels), draw(0.003, np.radians(0.1), _draw_cartpole_pixels))
+    shaded = envs_py.make("cartpole_factors", seed=0, shading="cover")
+    assert not np.array_equal(shaded.reset(seed=0)[0], envs_py.make("cartpole_factors", seed=0).reset(seed=0)[0])
 
 
 def test_cartpole_reward_and_termination():
