@@ -10,7 +10,7 @@ form, since there are more pixels than rows. It bounds nothing, since a nonlinea
 do better, but a latent block whose R^2 falls far below this has not kept what a linear read
 of the frames sees.
 
-    .venv/bin/python scripts/frame_readability.py [env steps, default 10000] [frames, default 3]
+    .venv/bin/python scripts/frame_readability.py [env steps, default 10000] [frames, default 3] [shading, default pixel]
 """
 
 import sys
@@ -28,9 +28,9 @@ LAMBDAS = 10.0 ** np.arange(-5, 3)
 FOLDS = 5
 
 
-def collect(steps: int, history: int):
+def collect(steps: int, history: int, shading: str = "pixel"):
     """(pixels, factors) per group, and each row's episode index."""
-    env = envs_py.make("cartpole_factors", seed=0)
+    env = envs_py.make("cartpole_factors", seed=0, shading=shading)
     rng = np.random.default_rng(0)
     x = {g: [] for g in BANDS}
     y = {g: [] for g in BANDS}
@@ -84,7 +84,8 @@ def held_out_r2(x, y, episode):
 if __name__ == "__main__":
     steps = int(sys.argv[1]) if len(sys.argv) > 1 else 10000
     history = int(sys.argv[2]) if len(sys.argv) > 2 else 3
-    groups, episode = collect(steps, history)
+    shading = sys.argv[3] if len(sys.argv) > 3 else "pixel"
+    groups, episode = collect(steps, history, shading)
     for group, (x, y) in groups.items():
         r2_ = held_out_r2(x, y, episode)
         print(f"{group}: R^2 from {history} frames' pixels, (x, x_dot, theta, theta_dot) = {np.round(r2_, 2)}, mean {r2_.mean():.2f}")
