@@ -188,6 +188,18 @@ fn check_keys(user: &Table, reference: &Table, prefix: &str) -> Result<()> {
     Ok(())
 }
 
+/// The dotted path of a string value `value` in `table`, if one holds it.
+fn key_holding(table: &Table, prefix: &str, value: &str) -> Option<String> {
+    table.iter().find_map(|(key, v)| {
+        let path = if prefix.is_empty() { key.clone() } else { format!("{prefix}.{key}") };
+        match v {
+            Value::String(s) if s == value => Some(path),
+            Value::Table(t) => key_holding(t, &path, value),
+            _ => None,
+        }
+    })
+}
+
 fn merge(into: &mut Table, from: Table) {
     for (k, v) in from {
         match (into.get_mut(&k), v) {
@@ -251,8 +263,13 @@ impl Config {
         let reference = Table::try_from(Config::default()).map_err(|e| Error::Msg(format!("default config: {e}")))?;
         check_keys(&table, &reference, "")?;
         let mut full = reference;
-        merge(&mut full, table);
-        let cfg: Config = Value::Table(full).try_into().map_err(|e: toml::de::Error| Error::config("config", e.message().to_string()))?;
+        merge(&mut full, table.clone());
+        let cfg: Config = Value::Table(full).try_into().map_err(|e: toml::de::Error| {
+            let message = e.message().to_string();
+            // serde names a bad enum value but not its key: find the user's key that holds it.
+            let bad = message.strip_prefix("unknown variant `").and_then(|m| m.split('`').next());
+            Error::config(bad.and_then(|v| key_holding(&table, "", v)).unwrap_or_else(|| "config".into()), message)
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -385,6 +402,7 @@ mod tests {
             (vec!["world_model.kl.nn.dynamics_scale=-1"], "world_model.kl.nn"),
             (vec!["agent=alphazero"], "agent"),
             (vec!["cip.empowerment_estimate=model"], "cip.empowerment_estimate"),
+            (vec!["world_model.nn_read_score=r3"], "world_model.nn_read_score: unknown variant `r3`"),
         ] {
             let sets: Vec<&str> = sets;
             let e = key_of(load("", &sets));
