@@ -112,7 +112,9 @@ pub struct WorldModelConfig {
     /// correlations. The MI's gradient in a pair, rho / (1 - rho^2), grows without bound as
     /// the pair nears a copy, where the mean's, 2 rho / K, stays flat; with the mean at lambda
     /// 10 the read fell to about 0.5 and the probe still read the main cartpole from nn at
-    /// 0.64-0.72 (docs/world_model.md, Session 18).
+    /// 0.64-0.72 (docs/world_model.md, Session 18). The MI at lambda 1 (one seed) stopped the
+    /// decoder drawing from nn at all, yet the probe read the main cartpole there at 0.77; at
+    /// lambda 4 the model lost detail everywhere (Session 19).
     pub nn_read_score: ReadScore,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
