@@ -4,7 +4,7 @@ The frame shows the second cartpole's state only through where it draws the cart
 pole: the cart's column and the pole tip's column and height. This script reads the four
 state variables from those three positions over the last k frames of the current
 episode (zeros and an absent-flag before the episode start), on random-action episodes of
-`cartpole_factors`, two ways: a ridge read of the integers themselves (a linear filter),
+`cartpole_factors`, two ways: a ridge read of the positions themselves (a linear filter),
 and a ridge read of random ReLU features of them as well (a nonlinear one). The positions
 are exact, as the frame shows them to a small fraction of a pixel with `shading="cover"`;
 `--rounded` reads them rounded to whole pixels, as the default frame draws them. The penalty is
@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from envs_py.cartpole_factors import DISTRACTOR_POLE, HALF_LENGTH, SIZE, CartpoleFactors  # noqa: E402
 
-SCALE = 9.0  # the second cartpole's pixels per unit (cartpole_factors._draw)
+SCALE = 9.0  # the second cartpole's pixels per unit (CartpoleFactors._draw)
 LAMBDAS = 10.0 ** np.arange(-6, 1)
 
 
