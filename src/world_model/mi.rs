@@ -200,8 +200,8 @@ impl LinearRead {
     const RIDGE: f64 = 1e-3;
     /// How many canonical pairs the penalty averages over.
     pub const TOP: usize = 8;
-    /// The cap on each squared canonical correlation in [`LinearRead::gaussian_mi`]: at most
-    /// 2.3 nats a pair.
+    /// Where [`LinearRead::gaussian_mi`] turns linear in each squared canonical correlation:
+    /// 2.3 nats there, at most 2.8 nats a pair.
     const MAX_SQUARED_CORRELATION: f64 = 0.99;
     /// Subspace iterations per solve, each started from the last solve's directions.
     const ITERATIONS: usize = 5;
@@ -276,11 +276,17 @@ impl LinearRead {
     }
 
     /// The Gaussian mutual information of the read's canonical pairs on this batch,
-    /// -1/2 sum_k log(1 - rho_k^2) in nats, with rho_k^2 capped at
-    /// [`LinearRead::MAX_SQUARED_CORRELATION`] so that an exact copy costs a finite amount.
+    /// -1/2 sum_k log(1 - rho_k^2) in nats, continued above rho_k^2 = c =
+    /// [`LinearRead::MAX_SQUARED_CORRELATION`] by its tangent in rho^2, so that an exact copy
+    /// costs a finite amount and a near one still has a gradient:
+    /// -1/2 log(1 - min(rho^2, c)) + 1/2 max(rho^2 - c, 0) / (1 - c).
+    /// A clamp at c instead gave no gradient at all to the pairs closest to a copy.
     pub fn gaussian_mi(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        let r2 = self.correlations(x, y)?.sqr()?.clamp(0.0, Self::MAX_SQUARED_CORRELATION)?;
-        r2.affine(-1.0, 1.0)?.log()?.sum_all()? * -0.5
+        let c = Self::MAX_SQUARED_CORRELATION;
+        let r2 = self.correlations(x, y)?.sqr()?;
+        let below = (r2.clamp(0.0, c)?.affine(-1.0, 1.0)?.log()? * -0.5)?;
+        let above = ((r2 - c)?.relu()? * (0.5 / (1.0 - c)))?;
+        (below + above)?.sum_all()
     }
 }
 
@@ -429,10 +435,13 @@ mod tests {
     fn the_gaussian_mi_of_the_read_is_the_closed_form_and_caps_a_copy() {
         // y_0 = sum of x's 4 columns + noise of std sigma, y_1 independent: jointly Gaussian
         // with one canonical correlation rho^2 = 4 / (4 + sigma^2), so I(x; y) = -1/2
-        // log(1 - rho^2). With sigma = 1 that is 0.805 nats; an exact copy (sigma = 0) is
-        // capped at -1/2 log(0.01) = 2.303.
+        // log(1 - rho^2). With sigma = 1 that is 0.805 nats. Above rho^2 = 0.99 the tangent
+        // takes over: a near copy (sigma = 0.05, rho^2 = 0.99938) costs -1/2 log(0.01) +
+        // 1/2 (0.99938 - 0.99) / 0.01 = 2.772, an exact one (sigma = 0) 2.803.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-        for (sigma, expected) in [(1.0f32, -0.5 * (0.2f64).ln()), (0.0, -0.5 * (0.01f64).ln())] {
+        let cost = |rho2: f64| -0.5 * (0.01f64).ln() + 0.5 * (rho2 - 0.99) / 0.01;
+        let mut gradients = Vec::new();
+        for (sigma, expected) in [(1.0f32, -0.5 * (0.2f64).ln()), (0.05, cost(4.0 / (4.0 + 0.0025))), (0.0, cost(1.0))] {
             let params = Params::new(8);
             let read = LinearRead::new(params.builder(&Device::Cpu), 4, 2, 0.9).unwrap();
             for _ in 0..30 {
@@ -446,7 +455,10 @@ mod tests {
             let g = read.gaussian_mi(xv.as_tensor(), &y).unwrap().backward().unwrap();
             let g = g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(g.is_finite(), "sigma {sigma}: gradient {g}");
+            gradients.push(g);
         }
+        // A near copy is pushed at least as hard as a loose pair (a clamp gave it nothing).
+        assert!(gradients[1] > gradients[0], "{gradients:?}");
     }
 
     #[test]
