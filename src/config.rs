@@ -403,6 +403,7 @@ mod tests {
             (vec!["agent=alphazero"], "agent"),
             (vec!["cip.empowerment_estimate=model"], "cip.empowerment_estimate"),
             (vec!["world_model.nn_read_score=r3"], "world_model.nn_read_score: unknown variant `r3`"),
+            (vec!["world_model.nn_read_decay=1"], "world_model.nn_read_decay"),
         ] {
             let sets: Vec<&str> = sets;
             let e = key_of(load("", &sets));

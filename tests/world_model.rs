@@ -176,3 +176,40 @@ fn the_nn_penalties_push_s_r_only_with_both_sides() {
     assert_eq!(ar_gradient(false), 0.0);
     assert!(ar_gradient(true) > 0.0);
 }
+
+#[test]
+fn with_own_params_the_nn_penalties_move_nn_alone() {
+    let replay = dataset(3);
+    let b = batch(&replay, 4);
+    let cfg = small_config();
+    let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+    let model = &learner.model;
+    let (_, actions, rollout) = model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+    let (shared, _) = model.nn_and_sr_features(&rollout).unwrap().unwrap();
+    let own = model.rssm.own_features(3, &rollout, &actions).unwrap().unwrap();
+    let gap: f32 = (&own - &shared).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+    assert!(gap < 1e-5, "the recomputed features are the rollout's own, off by {gap}");
+    // Squared gradient of a sum of the features, per parameter.
+    let reached = |features: &Tensor| -> Vec<(String, Tensor)> {
+        let grads = features.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        learner.params.vars().into_iter().filter_map(|(name, v)| grads.get(&v).map(|g| (name, g.clone()))).filter(|(_, g)| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0).collect()
+    };
+    let names = |r: &[(String, Tensor)]| r.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    // Through the rollout, the features depend on the encoder and on ar's transition.
+    let through = names(&reached(&shared));
+    assert!(through.iter().any(|n| n.contains("encoder")) && through.iter().any(|n| n.contains("rssm.ar.")), "{through:?}");
+    // Recomputed, on nn's transition and nn's mean rows of the posterior's output layer only.
+    let own_reach = reached(&own);
+    for (name, g) in &own_reach {
+        assert!(name.contains("rssm.nn.") || name.contains("rssm.posterior_out."), "{name} is not nn's own");
+        if name.contains("posterior_out") {
+            // Rows 0..12 are the means of ar, nr, an (4 each), then nn's 4 means, then the stds.
+            let sq = g.sqr().unwrap();
+            let rows = if g.rank() == 2 { sq.sum(1).unwrap() } else { sq }.to_vec1::<f32>().unwrap();
+            for (i, r) in rows.iter().enumerate() {
+                assert_eq!(*r > 0.0, (12..16).contains(&i), "{name} row {i}: {r}");
+            }
+        }
+    }
+    assert!(own_reach.iter().any(|(n, _)| n.contains("rssm.nn.gru")) && own_reach.iter().any(|(n, _)| n.contains("posterior_out")), "{:?}", names(&own_reach));
+}

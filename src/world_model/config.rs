@@ -114,8 +114,15 @@ pub struct WorldModelConfig {
     /// 10 the read fell to about 0.5 and the probe still read the main cartpole from nn at
     /// 0.64-0.72 (docs/world_model.md, Session 18). The MI at lambda 1 (one seed) stopped the
     /// decoder drawing from nn at all, yet the probe read the main cartpole there at 0.77; at
-    /// lambda 4 the model lost detail everywhere (Session 19).
+    /// lambda 4 the model lost detail everywhere (Session 19; both with a clamp at rho^2 =
+    /// 0.99 that gave the pairs above it no gradient, since replaced by a tangent). Moving
+    /// nn's own parameters alone (`nn_sr_own_params`), at lambda 4 and 16, the read held at
+    /// 0.8-0.95 (Session 20).
     pub nn_read_score: ReadScore,
+    /// Per-update decay of the moving moments the read is solved on (0.99: about 100
+    /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by
+    /// moving a copy to directions the last solve did not read.
+    pub nn_read_decay: f64,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
     /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
@@ -123,6 +130,14 @@ pub struct WorldModelConfig {
     /// read by re-encoding what it shares, without either side giving it up
     /// (docs/world_model.md, Session 18).
     pub nn_sr_both_sides: bool,
+    /// The `lambda_nn_sr` and `lambda_nn_read` terms move only nn's own parameters, its
+    /// transition and its rows of the posterior's output layer (false by default: their
+    /// gradient also reaches what nn's features are computed from, z of t-1 through nn's
+    /// GRU, and the shared posterior layer and encoder). nn's features are recomputed from
+    /// detached inputs for them ([`super::rssm::Rssm::own_features`]). Without it the
+    /// terms can lower the read by changing s^r: the Gaussian-MI read at lambda 4 took
+    /// detail out of the whole model (docs/world_model.md, Session 19).
+    pub nn_sr_own_params: bool,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
     /// and nn's GRU cannot carry a copy of s^r. On `cartpole_factors` nn's own z then holds
@@ -163,7 +178,9 @@ impl Default for WorldModelConfig {
             lambda_nn_sr: 0.0,
             lambda_nn_read: 0.0,
             nn_read_score: ReadScore::MeanR2,
+            nn_read_decay: 0.99,
             nn_sr_both_sides: false,
+            nn_sr_own_params: false,
             closed_irrelevant: false,
             min_std: 0.1,
             continuation: false,
@@ -218,6 +235,9 @@ impl WorldModelConfig {
             if v < 0.0 {
                 return Err((format!("world_model.{key}"), format!("must be >= 0, got {v}")));
             }
+        }
+        if !(0.0..1.0).contains(&self.nn_read_decay) {
+            return Err(("world_model.nn_read_decay".into(), format!("must be in [0, 1), got {}", self.nn_read_decay)));
         }
         Ok(())
     }

@@ -13,6 +13,8 @@
 //! read of nn's explains, as the mean squared correlation of their top 8 canonical pairs
 //! ([`super::mi::LinearRead::r2`]), or with `nn_read_score = "gaussian_mi"` as
 //! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]).
+//! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
+//! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! The conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -33,8 +35,6 @@ use crate::train::replay::Batch;
 const CONTROLLABLE: &[usize] = &[AR, AN];
 const UNCONTROLLABLE: &[usize] = &[NR, NN];
 const REWARD_IRRELEVANT: &[usize] = &[AN, NN];
-/// Per-update decay of the nn read's averages: about 100 batches, or 4 bursts of updates.
-const NN_READ_DECAY: f64 = 0.99;
 
 /// Losses and estimates of one update, each term on its own.
 pub type Metrics = BTreeMap<String, f32>;
@@ -107,7 +107,7 @@ impl WorldModel {
             reward_irr: if mi_r { make("reward_irr", irr, sr, Target::Gaussian(1))? } else { None },
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
-            nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, NN_READ_DECAY)?) } else { None },
+            nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, self.cfg.nn_read_decay)?) } else { None },
         })
     }
 
@@ -254,6 +254,8 @@ impl WorldModel {
             }
             // Logged whenever nn is on; priced only with lambda_nn_sr > 0.
             if let Some((nn, sr)) = self.nn_and_sr_features(&rollout)? {
+                // The same values, recomputed so that the terms move nn's own parameters alone.
+                let nn = if self.cfg.nn_sr_own_params { self.rssm.own_features(NN, &rollout, &prev_actions)?.expect("nn is on") } else { nn };
                 let value = squared_cross_correlation(&nn, &sr)?;
                 m.insert("corr_nn_sr".into(), value.to_scalar()?);
                 if self.cfg.lambda_nn_sr > 0.0 {

@@ -195,17 +195,23 @@ impl Rssm {
         Tensor::cat(&parts, D::Minus1).map(Some)
     }
 
+    /// Block slot j's deterministic step: h_t = GRU(x(z_t-1, a_t-1), h_t-1).
+    fn deter_step(&self, j: usize, prev: &State, prev_action: &Tensor) -> Result<Tensor> {
+        let t = &self.transitions[j];
+        let mut inputs: Vec<&Tensor> = t.reads.iter().map(|&k| &prev.z[k]).collect();
+        if t.takes_action {
+            inputs.push(prev_action);
+        }
+        let x = t.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
+        t.gru.step(&x, &prev.h[j])
+    }
+
     /// The deterministic step and the priors: h_t = GRU(x(z_t-1, a_t-1), h_t-1), p(z_t | h_t).
     pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
         let mut hs = Vec::with_capacity(self.active.len());
         let mut priors = Vec::with_capacity(self.active.len());
         for (j, t) in self.transitions.iter().enumerate() {
-            let mut inputs: Vec<&Tensor> = t.reads.iter().map(|&k| &prev.z[k]).collect();
-            if t.takes_action {
-                inputs.push(prev_action);
-            }
-            let x = t.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
-            let h = t.gru.step(&x, &prev.h[j])?;
+            let h = self.deter_step(j, prev, prev_action)?;
             let raw = t.prior_out.forward(&t.prior_hidden.forward(&h)?.elu(1.0)?)?;
             priors.push(Dist::from_raw(&raw, self.stoch[j], self.min_std)?);
             hs.push(h);
@@ -213,21 +219,51 @@ impl Rssm {
         Ok((hs, priors))
     }
 
-    /// q(z_t | h_t, e_t) for every block.
-    pub fn posterior(&self, h: &[Tensor], embed: &Tensor) -> Result<Vec<Dist>> {
+    /// The posterior's hidden layer, ELU(Linear([h_t of every block, e_t])).
+    fn posterior_layer(&self, h: &[Tensor], embed: &Tensor) -> Result<Tensor> {
         let mut inputs: Vec<&Tensor> = h.iter().collect();
         inputs.push(embed);
-        let raw = self.posterior_out.forward(&self.posterior_hidden.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?)?;
-        let mut offset = 0;
-        self.stoch
-            .iter()
-            .map(|&s| {
+        self.posterior_hidden.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)
+    }
+
+    /// Offset of block slot j's mean among the posterior's outputs (its std follows all means).
+    fn stoch_offset(&self, j: usize) -> usize {
+        self.stoch[..j].iter().sum()
+    }
+
+    /// q(z_t | h_t, e_t) for every block, and the posterior's hidden layer.
+    pub fn posterior(&self, h: &[Tensor], embed: &Tensor) -> Result<(Vec<Dist>, Tensor)> {
+        let hidden = self.posterior_layer(h, embed)?;
+        let raw = self.posterior_out.forward(&hidden)?;
+        let total: usize = self.stoch.iter().sum();
+        let dists = (0..self.stoch.len())
+            .map(|j| {
+                let (offset, s) = (self.stoch_offset(j), self.stoch[j]);
                 let mean = raw.narrow(D::Minus1, offset, s)?;
-                let std_raw = raw.narrow(D::Minus1, self.stoch.iter().sum::<usize>() + offset, s)?;
-                offset += s;
+                let std_raw = raw.narrow(D::Minus1, total + offset, s)?;
                 Ok(Dist { mean, std: (softplus(&std_raw)? + self.min_std)? })
             })
-            .collect()
+            .collect::<Result<_>>()?;
+        Ok((dists, hidden))
+    }
+
+    /// Block b's posterior features [h_t, mean z_t] at steps t >= 1 of a rollout, stacked
+    /// time-major ((T - 1) B, F), recomputed from detached inputs (h and z of t-1, the
+    /// posterior's hidden layer at t): the rollout's own values, but a loss on them moves
+    /// only b's own parameters, its transition and its rows of the posterior's output
+    /// layer. None if b is off.
+    pub fn own_features(&self, b: usize, rollout: &Rollout, prev_actions: &[Tensor]) -> Result<Option<Tensor>> {
+        let Some(j) = self.slot(b) else { return Ok(None) };
+        let (offset, s) = (self.stoch_offset(j), self.stoch[j]);
+        let mean_rows = Linear::new(self.posterior_out.weight().narrow(0, offset, s)?, self.posterior_out.bias().map(|b| b.narrow(0, offset, s)).transpose()?);
+        let per_step = (1..rollout.states.len())
+            .map(|t| {
+                let h = self.deter_step(j, &rollout.states[t - 1].detach(), &prev_actions[t].detach())?;
+                let mean = mean_rows.forward(&rollout.posterior_hidden[t].detach())?;
+                Tensor::cat(&[h, mean], D::Minus1)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&per_step, 0).map(Some)
     }
 
     /// One imagined step under the priors of all blocks.
@@ -243,6 +279,8 @@ pub struct Rollout {
     pub states: Vec<State>,
     pub posteriors: Vec<Vec<Dist>>,
     pub priors: Vec<Vec<Dist>>,
+    /// The posterior's hidden layer at each step ([`Rssm::own_features`] reads it).
+    pub posterior_hidden: Vec<Tensor>,
 }
 
 impl Rssm {
@@ -251,10 +289,11 @@ impl Rssm {
     pub fn observe(&self, embeds: &[Tensor], prev_actions: &[Tensor], noise: &mut Noise) -> Result<Rollout> {
         let batch = embeds[0].dim(0)?;
         let mut state = self.initial(batch, embeds[0].device())?;
-        let mut out = Rollout { states: Vec::new(), posteriors: Vec::new(), priors: Vec::new() };
+        let mut out = Rollout { states: Vec::new(), posteriors: Vec::new(), priors: Vec::new(), posterior_hidden: Vec::new() };
         for (e, a) in embeds.iter().zip(prev_actions) {
             let (h, priors) = self.prior(&state, a)?;
-            let posts = self.posterior(&h, e)?;
+            let (posts, hidden) = self.posterior(&h, e)?;
+            out.posterior_hidden.push(hidden);
             let z = posts.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
             state = State { h, z };
             out.states.push(state.clone());
