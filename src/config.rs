@@ -404,6 +404,7 @@ mod tests {
             (vec!["cip.empowerment_estimate=model"], "cip.empowerment_estimate"),
             (vec!["world_model.nn_read_score=r3"], "world_model.nn_read_score: unknown variant `r3`"),
             (vec!["world_model.nn_read_decay=1"], "world_model.nn_read_decay"),
+            (vec!["world_model.decoder_swap_nn=1.5"], "world_model.decoder_swap_nn"),
         ] {
             let sets: Vec<&str> = sets;
             let e = key_of(load("", &sets));

@@ -213,3 +213,39 @@ fn with_own_params_the_nn_penalties_move_nn_alone() {
     }
     assert!(own_reach.iter().any(|(n, _)| n.contains("rssm.nn.gru")) && own_reach.iter().any(|(n, _)| n.contains("posterior_out")), "{:?}", names(&own_reach));
 }
+
+#[test]
+fn the_decoder_swap_gives_rows_another_rows_nn_detached() {
+    let replay = dataset(3);
+    let b = batch(&replay, 4);
+    let mut cfg = small_config();
+    let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+    let (_, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+    let features = |blocks: &[usize]| Tensor::cat(&rollout.states.iter().map(|s| learner.model.rssm.feature(s, blocks).unwrap().unwrap()).collect::<Vec<_>>(), 0).unwrap();
+    let full = features(&[0, 1, 2, 3]);
+    let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
+    // Off: the decoder reads the rollout as it is.
+    assert_eq!(rows(&learner.model.decoder_input(&rollout.states, &full, &mut Noise::new(1)).unwrap()), rows(&full));
+    // Every row swapped: s^r, an and nn's partner, which is the same other row at every step.
+    cfg.decoder_swap_nn = 1.0;
+    let swapping = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+    let input = swapping.model.decoder_input(&rollout.states, &full, &mut Noise::new(1)).unwrap();
+    let nn_width = learner.model.rssm.feature_dim(&[3]);
+    let rest_width = full.dim(1).unwrap() - nn_width;
+    assert_eq!(rows(&input.narrow(1, 0, rest_width).unwrap()), rows(&full.narrow(1, 0, rest_width).unwrap()));
+    let (ours, nn) = (rows(&full.narrow(1, rest_width, nn_width).unwrap()), rows(&input.narrow(1, rest_width, nn_width).unwrap()));
+    let n = b.obs.dim(0).unwrap();
+    for i in 0..n {
+        let partner = (0..n).find(|&j| nn[i] == ours[j]).unwrap_or_else(|| panic!("row {i} took no row's nn"));
+        assert_ne!(partner, i, "row {i} kept its own nn");
+        for t in 1..rollout.states.len() {
+            assert_eq!(nn[t * n + i], ours[t * n + partner], "row {i} changed partner at step {t}");
+        }
+    }
+    // Detached: no gradient leaves the swapped nn columns.
+    let grads = input.narrow(1, rest_width, nn_width).unwrap().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+    for (name, v) in learner.params.vars() {
+        let g = grads.get(&v).map_or(0.0, |g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap());
+        assert_eq!(g, 0.0, "{name} gets a gradient from the swapped nn");
+    }
+}

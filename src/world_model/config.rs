@@ -138,6 +138,13 @@ pub struct WorldModelConfig {
     /// terms can lower the read by changing s^r: the Gaussian-MI read at lambda 4 took
     /// detail out of the whole model (docs/world_model.md, Session 19).
     pub nn_sr_own_params: bool,
+    /// Fraction of a batch's rows whose reconstruction reads another row's nn (0 by default,
+    /// not in DESIGN 3.4): nn's [h, z] there comes, detached, from a random partner row at
+    /// every step, the swap of CIP's augmentation (Sec. 4.1) made on the decoder's input.
+    /// The decoder cannot tell a swapped row, so detail that s^r also holds is drawn more
+    /// cheaply from s^r, which is never wrong, than from nn, which is wrong on this fraction
+    /// of rows: a copy of s^r in nn stops paying for itself in reconstruction.
+    pub decoder_swap_nn: f64,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
     /// and nn's GRU cannot carry a copy of s^r. On `cartpole_factors` nn's own z then holds
@@ -181,6 +188,7 @@ impl Default for WorldModelConfig {
             nn_read_decay: 0.99,
             nn_sr_both_sides: false,
             nn_sr_own_params: false,
+            decoder_swap_nn: 0.0,
             closed_irrelevant: false,
             min_std: 0.1,
             continuation: false,
@@ -235,6 +243,9 @@ impl WorldModelConfig {
             if v < 0.0 {
                 return Err((format!("world_model.{key}"), format!("must be >= 0, got {v}")));
             }
+        }
+        if !(0.0..=1.0).contains(&self.decoder_swap_nn) {
+            return Err(("world_model.decoder_swap_nn".into(), format!("must be in [0, 1], got {}", self.decoder_swap_nn)));
         }
         if !(0.0..1.0).contains(&self.nn_read_decay) {
             return Err(("world_model.nn_read_decay".into(), format!("must be in [0, 1), got {}", self.nn_read_decay)));

@@ -15,6 +15,8 @@
 //! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
+//! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows
+//! ([`WorldModel::decoder_input`]).
 //! The conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
@@ -26,6 +28,7 @@ use candle_nn::VarBuilder;
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
 use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
+use crate::cip::augment::partners;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
 use crate::train::noise::Noise;
@@ -172,6 +175,33 @@ impl WorldModel {
         self.decoder.forward(&self.stacked(states, &[AR, NR, AN, NN], false)?.expect("ar is on"))
     }
 
+    /// What the reconstruction loss decodes: `full`, the [h, z] of all blocks over a rollout,
+    /// except that a fraction `decoder_swap_nn` of the batch rows read nn's [h, z], detached,
+    /// from another row (the same partner at every step, drawn by
+    /// [`crate::cip::augment::partners`]). Detached, the swap teaches the decoder and the
+    /// other blocks, and never pushes nn to hold less.
+    pub fn decoder_input(&self, states: &[State], full: &Tensor, noise: &mut Noise) -> Result<Tensor> {
+        let ratio = self.cfg.decoder_swap_nn;
+        if ratio == 0.0 || self.rssm.slot(NN).is_none() {
+            return Ok(full.clone());
+        }
+        let partner = partners(states[0].h[0].dim(0)?, ratio, &mut noise.rng);
+        let keep: Vec<f32> = partner.iter().enumerate().map(|(i, &j)| if i as u32 == j { 1.0 } else { 0.0 }).collect();
+        let keep = Tensor::new(keep, full.device())?.unsqueeze(1)?;
+        let idx = Tensor::new(partner.as_slice(), full.device())?;
+        let per_step = states
+            .iter()
+            .map(|s| {
+                let nn = self.rssm.feature(s, &[NN])?.expect("nn is on");
+                let other = nn.detach().index_select(&idx, 0)?;
+                let nn = (nn.broadcast_mul(&keep)? + other.broadcast_mul(&keep.affine(-1.0, 1.0)?)?)?;
+                let rest = self.rssm.feature(s, &[AR, NR, AN])?.expect("ar is always on");
+                Tensor::cat(&[rest, nn], D::Minus1)
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Tensor::cat(&per_step, 0)
+    }
+
     /// Each block's visualisation decoder on that block's part of the states, stacked.
     pub fn reconstruct_blocks(&self, states: &[State]) -> Result<Vec<(usize, Tensor)>> {
         self.vis.iter().zip(&self.rssm.active).map(|(dec, &b)| Ok((b, dec.forward(&self.stacked(states, &[b], false)?.expect("active"))?))).collect()
@@ -188,7 +218,7 @@ impl WorldModel {
         let full = self.stacked(&rollout.states, &all, false)?.expect("ar is always on");
         let sr = self.stacked(&rollout.states, REWARD_RELEVANT, false)?.expect("ar is always on");
 
-        let recon = reconstruction_loss(&self.decoder.forward(&full)?, &x)?;
+        let recon = reconstruction_loss(&self.decoder.forward(&self.decoder_input(&rollout.states, &full, noise)?)?, &x)?;
         let rewards = tm(&batch.rewards)?.flatten_all()?;
         let not_first = (tm(&batch.first)?.flatten_all()?.neg()? + 1.0)?;
         let reward_nll = ((self.reward.forward(&sr)?.squeeze(1)? - &rewards)?.sqr()? * 0.5)?;
