@@ -143,7 +143,10 @@ pub struct WorldModelConfig {
     /// every step, the swap of CIP's augmentation (Sec. 4.1) made on the decoder's input.
     /// The decoder cannot tell a swapped row, so detail that s^r also holds is drawn more
     /// cheaply from s^r, which is never wrong, than from nn, which is wrong on this fraction
-    /// of rows: a copy of s^r in nn stops paying for itself in reconstruction.
+    /// of rows: a copy of s^r in nn stops paying for itself in reconstruction. On
+    /// `cartpole_factors` (seed 0, 0.25 and 0.05) the decoder then stopped drawing from nn
+    /// at all, nn formed no content of its own, the second cartpole went to ar, and nn kept
+    /// its unused copy of the main cartpole (docs/world_model.md, Session 21).
     pub decoder_swap_nn: f64,
     /// The transitions of an and nn read only z_an and z_nn, not all of z (not in DESIGN 3.2,
     /// whose default is false): the reward-irrelevant part is a closed latent MDP like s^r,
