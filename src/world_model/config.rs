@@ -17,6 +17,7 @@ pub const NN: usize = 3;
 pub enum ReadScore {
     MeanR2,
     GaussianMi,
+    BatchR2,
 }
 
 /// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
@@ -117,7 +118,9 @@ pub struct WorldModelConfig {
     /// lambda 4 the model lost detail everywhere (Session 19; both with a clamp at rho^2 =
     /// 0.99 that gave the pairs above it no gradient, since replaced by a tangent). Moving
     /// nn's own parameters alone (`nn_sr_own_params`), at lambda 4 and 16, the read held at
-    /// 0.8-0.95 (Session 20).
+    /// 0.8-0.95 (Session 20). `"batch_r2"` prices instead the held-out R^2 of the ridge read
+    /// of s^r from nn solved inside the graph on each batch ([`super::mi::batch_read_r2`]),
+    /// which nn cannot lower by adding variance along a read held fixed (Session 21).
     pub nn_read_score: ReadScore,
     /// Per-update decay of the moving moments the read is solved on (0.99: about 100
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by

@@ -290,6 +290,55 @@ impl LinearRead {
     }
 }
 
+/// A^-1 for a symmetric positive-definite A (P, P) by Newton-Schulz iteration,
+/// X_k+1 = X_k (2 I - A X_k) from X_0 = I / tr(A). The residual I - A X squares each step,
+/// from at most 1 - lambda_min / tr(A), so `steps` must cover log2(tr(A) / lambda_min) and a
+/// few more. Matmuls only, so candle's autograd differentiates through the inverse.
+pub fn newton_schulz_inverse(a: &Tensor, steps: usize) -> Result<Tensor> {
+    let eye = Tensor::eye(a.dim(0)?, a.dtype(), a.device())?;
+    let mut x = eye.broadcast_div(&(a * &eye)?.sum_all()?)?;
+    let twice = (&eye * 2.0)?;
+    for _ in 0..steps {
+        x = x.matmul(&(&twice - a.matmul(&x)?)?)?;
+    }
+    Ok(x)
+}
+
+/// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
+/// this batch: W = (X_f^T X_f + r I)^-1 X_f^T Y_f on the even rows, scored on the odd ones,
+/// 1 - |Y_s - X_s W|^2 / |Y_s|^2 (the columns of x and y standardised on the batch, each
+/// half centred on the fitting half's means, r = [`BATCH_READ_RIDGE`]). Standardised, x
+/// cannot raise the ridge by adding loud columns either. Unlike
+/// [`LinearRead`], whose read is held fixed in the loss, this is the best read of the batch
+/// at every step: x cannot lower it by adding variance that y does not explain, only by
+/// dropping what y does. Held out, so that the fit of noise (about P / N) is not priced.
+pub fn batch_read_r2(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let halves = |v: &Tensor| -> Result<(Tensor, Tensor)> {
+        let (n, f) = (v.dim(0)? / 2 * 2, v.dim(1)?);
+        let pairs = v.narrow(0, 0, n)?.reshape((n / 2, 2, f))?;
+        Ok((pairs.narrow(1, 0, 1)?.squeeze(1)?, pairs.narrow(1, 1, 1)?.squeeze(1)?))
+    };
+    let ((xf, xs), (yf, ys)) = (halves(&standardised(x)?)?, halves(&standardised(y)?)?);
+    let (mx, my) = (xf.mean_keepdim(0)?, yf.mean_keepdim(0)?);
+    let (xf, yf) = (xf.broadcast_sub(&mx)?, yf.broadcast_sub(&my)?);
+    let (xs, ys) = (xs.broadcast_sub(&mx)?, ys.broadcast_sub(&my)?);
+    let n = xf.dim(0)? as f64;
+    let cxx = (xf.t()?.matmul(&xf)? / n)?;
+    let eye = Tensor::eye(cxx.dim(0)?, cxx.dtype(), cxx.device())?;
+    let w = newton_schulz_inverse(&(cxx + (eye * BATCH_READ_RIDGE)?)?, BATCH_READ_STEPS)?.matmul(&(xf.t()?.matmul(&yf)? / n)?)?;
+    let residual = (ys.clone() - xs.matmul(&w)?)?.sqr()?.sum_all()?;
+    residual.div(&ys.sqr()?.sum_all()?)?.affine(-1.0, 1.0)
+}
+
+/// [`batch_read_r2`]'s ridge, on x's standardised columns. A batch of the cartpole preset
+/// has 176 rows for nn's 140 columns, so each half has fewer rows than columns: at 1e-2 the
+/// held-out R^2 sat below zero from the first update (-0.2 to -0.45), and its clamp gave
+/// the penalty no gradient.
+pub const BATCH_READ_RIDGE: f64 = 1.0;
+/// Newton-Schulz steps for [`batch_read_r2`]: with unit variances and the ridge at 1,
+/// tr(A) / lambda_min is at most 2 P, 2^9 for P = 140, so 20 steps converge.
+const BATCH_READ_STEPS: usize = 20;
+
 /// Canonical correlation analysis on covariances (row-major f64): the ridge read W =
 /// (C_xx + r_x I)^-1 C_xy, and the top K eigenvectors of L^-1 C_yx W L^-T, where
 /// C_yy + r_y I = L L^T (its eigenvalues are the squared canonical correlations), found by
@@ -429,6 +478,62 @@ mod tests {
         let xv = candle_core::Var::from_tensor(&x).unwrap();
         let g = read.r2(xv.as_tensor(), &y).unwrap().backward().unwrap();
         assert!(g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    }
+
+    #[test]
+    fn newton_schulz_inverts_a_badly_conditioned_matrix() {
+        // A = Q diag(1e-3 .. 1) Q^T, 6 x 6: tr(A) / lambda_min is about 2000.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let m = Tensor::from_vec((0..36).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (6, 6), &Device::Cpu).unwrap();
+        let q = crate::linalg::orthonormal_columns(&m.flatten_all().unwrap().to_vec1::<f64>().unwrap(), 6, 6);
+        let q = Tensor::from_vec(q, (6, 6), &Device::Cpu).unwrap();
+        let d = Tensor::new(&[1e-3, 0.01, 0.1, 0.3, 0.6, 1.0], &Device::Cpu).unwrap();
+        let a = q.broadcast_mul(&d.unsqueeze(0).unwrap()).unwrap().matmul(&q.t().unwrap()).unwrap();
+        let inv = newton_schulz_inverse(&a, 20).unwrap();
+        let off = (a.matmul(&inv).unwrap() - Tensor::eye(6, candle_core::DType::F64, &Device::Cpu).unwrap()).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f64>().unwrap();
+        assert!(off < 1e-9, "|A A^-1 - I| = {off}");
+    }
+
+    #[test]
+    fn the_batch_read_is_the_closed_form_and_extra_variance_does_not_lower_it() {
+        // y_0 = sum of x's 4 columns + noise of std 2 (rho^2 = 0.5), y_1 independent. With
+        // x's columns independent and standardised, the ridge read is C_xy / (1 + r), which
+        // explains 2 rho^2 / (1 + r) - rho^2 / (1 + r)^2 of y_0's variance and none of y_1's.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let n = 4000;
+        let mut normal = |k: usize| Tensor::from_vec((0..n * k).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect::<Vec<f32>>(), (n, k), &Device::Cpu).unwrap();
+        let x = normal(4);
+        let noise = normal(2);
+        let y = Tensor::cat(&[(x.sum_keepdim(1).unwrap() + (noise.narrow(1, 0, 1).unwrap() * 2.0).unwrap()).unwrap(), noise.narrow(1, 1, 1).unwrap()], 1).unwrap();
+        let r2 = batch_read_r2(&x, &y).unwrap().to_scalar::<f32>().unwrap();
+        let shrink = 1.0 / (1.0 + BATCH_READ_RIDGE as f32);
+        let expected = (2.0 * 0.5 * shrink - 0.5 * shrink * shrink) / 2.0;
+        assert!((r2 - expected).abs() < 0.03, "R^2 {r2}, expected {expected}");
+        // Ten loud columns that y does not depend on: a read held fixed would score worse
+        // (its prediction gets their noise); the batch's own read ignores them.
+        let loud = Tensor::cat(&[x.clone(), (normal(10) * 10.0).unwrap()], 1).unwrap();
+        let r2_loud = batch_read_r2(&loud, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((r2_loud - r2).abs() < 0.03, "R^2 {r2} without the loud columns, {r2_loud} with them");
+    }
+
+    #[test]
+    fn the_batch_read_gradient_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+        let v: Vec<f64> = (0..40 * 5).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect();
+        let x = Tensor::from_vec(v, (40, 5), &Device::Cpu).unwrap();
+        let y = (x.narrow(1, 0, 2).unwrap() + Tensor::from_vec((0..80).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (40, 2), &Device::Cpu).unwrap()).unwrap();
+        let xv = candle_core::Var::from_tensor(&x).unwrap();
+        let g = batch_read_r2(xv.as_tensor(), &y).unwrap().backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();
+        let eps = 1e-6;
+        for (i, j) in [(0, 0), (3, 2), (17, 4), (38, 1)] {
+            let bump = |d: f64| {
+                let mut v = x.to_vec2::<f64>().unwrap();
+                v[i][j] += d;
+                batch_read_r2(&Tensor::new(v, &Device::Cpu).unwrap(), &y).unwrap().to_scalar::<f64>().unwrap()
+            };
+            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
+            assert!((fd - g[i][j]).abs() < 1e-6 + 1e-4 * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);
+        }
     }
 
     #[test]

@@ -12,7 +12,9 @@
 //! ([`super::mi::squared_cross_correlation`]), and R^2 how much of s^r's features a linear
 //! read of nn's explains, as the mean squared correlation of their top 8 canonical pairs
 //! ([`super::mi::LinearRead::r2`]), or with `nn_read_score = "gaussian_mi"` as
-//! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]).
+//! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]),
+//! or with `"batch_r2"` as the held-out R^2 of a read solved on the batch itself
+//! ([`super::mi::batch_read_r2`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows
@@ -26,7 +28,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
+use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::cip::augment::partners;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
@@ -300,6 +302,11 @@ impl WorldModel {
                             let mi = read.gaussian_mi(&nn, &sr)?;
                             m.insert("nn_read_mi".into(), mi.to_scalar()?);
                             mi
+                        }
+                        ReadScore::BatchR2 => {
+                            let batch_r2 = batch_read_r2(&nn, &sr)?;
+                            m.insert("nn_batch_read".into(), batch_r2.to_scalar()?);
+                            batch_r2.relu()?
                         }
                     };
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;
