@@ -120,7 +120,9 @@ pub struct WorldModelConfig {
     /// nn's own parameters alone (`nn_sr_own_params`), at lambda 4 and 16, the read held at
     /// 0.8-0.95 (Session 20). `"batch_r2"` prices instead the held-out R^2 of the ridge read
     /// of s^r from nn solved inside the graph on each batch ([`super::mi::batch_read_r2`]),
-    /// which nn cannot lower by adding variance along a read held fixed (Session 21).
+    /// which nn cannot lower by adding variance along a read held fixed. At lambda 4 (one
+    /// run, 8k env steps) it fell to 0.19 while the probe read the main cartpole from nn
+    /// at 0.76: with fewer rows a half than nn has columns, nn dodges it too (Session 21).
     pub nn_read_score: ReadScore,
     /// Per-update decay of the moving moments the read is solved on (0.99: about 100
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by
