@@ -225,11 +225,11 @@ fn the_decoder_swap_gives_rows_another_rows_nn_detached() {
     let full = features(&[0, 1, 2, 3]);
     let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();
     // Off: the decoder reads the rollout as it is.
-    assert_eq!(rows(&learner.model.decoder_input(&rollout.states, &full, &mut Noise::new(1)).unwrap()), rows(&full));
+    assert_eq!(rows(&learner.model.decoder_input(&full, b.obs.dim(0).unwrap(), &mut Noise::new(1)).unwrap()), rows(&full));
     // Every row swapped: s^r, an and nn's partner, which is the same other row at every step.
     cfg.decoder_swap_nn = 1.0;
     let swapping = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
-    let input = swapping.model.decoder_input(&rollout.states, &full, &mut Noise::new(1)).unwrap();
+    let input = swapping.model.decoder_input(&full, b.obs.dim(0).unwrap(), &mut Noise::new(1)).unwrap();
     let nn_width = learner.model.rssm.feature_dim(&[3]);
     let rest_width = full.dim(1).unwrap() - nn_width;
     assert_eq!(rows(&input.narrow(1, 0, rest_width).unwrap()), rows(&full.narrow(1, 0, rest_width).unwrap()));

@@ -326,7 +326,7 @@ pub fn batch_read_r2(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     let cxx = (xf.t()?.matmul(&xf)? / n)?;
     let eye = Tensor::eye(cxx.dim(0)?, cxx.dtype(), cxx.device())?;
     let w = newton_schulz_inverse(&(cxx + (eye * BATCH_READ_RIDGE)?)?, BATCH_READ_STEPS)?.matmul(&(xf.t()?.matmul(&yf)? / n)?)?;
-    let residual = (ys.clone() - xs.matmul(&w)?)?.sqr()?.sum_all()?;
+    let residual = (&ys - xs.matmul(&w)?)?.sqr()?.sum_all()?;
     residual.div(&ys.sqr()?.sum_all()?)?.affine(-1.0, 1.0)
 }
 
@@ -509,8 +509,7 @@ mod tests {
         let shrink = 1.0 / (1.0 + BATCH_READ_RIDGE as f32);
         let expected = (2.0 * 0.5 * shrink - 0.5 * shrink * shrink) / 2.0;
         assert!((r2 - expected).abs() < 0.03, "R^2 {r2}, expected {expected}");
-        // Ten loud columns that y does not depend on: a read held fixed would score worse
-        // (its prediction gets their noise); the batch's own read ignores them.
+        // Ten loud columns that y does not depend on leave the batch's read where it was.
         let loud = Tensor::cat(&[x.clone(), (normal(10) * 10.0).unwrap()], 1).unwrap();
         let r2_loud = batch_read_r2(&loud, &y).unwrap().to_scalar::<f32>().unwrap();
         assert!((r2_loud - r2).abs() < 0.03, "R^2 {r2} without the loud columns, {r2_loud} with them");

@@ -177,31 +177,28 @@ impl WorldModel {
         self.decoder.forward(&self.stacked(states, &[AR, NR, AN, NN], false)?.expect("ar is on"))
     }
 
-    /// What the reconstruction loss decodes: `full`, the [h, z] of all blocks over a rollout,
-    /// except that a fraction `decoder_swap_nn` of the batch rows read nn's [h, z], detached,
-    /// from another row (the same partner at every step, drawn by
-    /// [`crate::cip::augment::partners`]). Detached, the swap teaches the decoder and the
-    /// other blocks, and never pushes nn to hold less.
-    pub fn decoder_input(&self, states: &[State], full: &Tensor, noise: &mut Noise) -> Result<Tensor> {
+    /// What the reconstruction loss decodes: `full`, the [h, z] of all blocks over a rollout
+    /// of `batch` rows a step (time-major), except that a fraction `decoder_swap_nn` of the
+    /// rows read nn's [h, z], detached, from another row (the same partner at every step,
+    /// drawn by [`crate::cip::augment::partners`]). Detached, the swap teaches the decoder
+    /// and the other blocks, and never pushes nn to hold less.
+    pub fn decoder_input(&self, full: &Tensor, batch: usize, noise: &mut Noise) -> Result<Tensor> {
         let ratio = self.cfg.decoder_swap_nn;
         if ratio == 0.0 || self.rssm.slot(NN).is_none() {
             return Ok(full.clone());
         }
-        let partner = partners(states[0].h[0].dim(0)?, ratio, &mut noise.rng);
-        let keep: Vec<f32> = partner.iter().enumerate().map(|(i, &j)| if i as u32 == j { 1.0 } else { 0.0 }).collect();
-        let keep = Tensor::new(keep, full.device())?.unsqueeze(1)?;
-        let idx = Tensor::new(partner.as_slice(), full.device())?;
-        let per_step = states
-            .iter()
-            .map(|s| {
-                let nn = self.rssm.feature(s, &[NN])?.expect("nn is on");
-                let other = nn.detach().index_select(&idx, 0)?;
-                let nn = (nn.broadcast_mul(&keep)? + other.broadcast_mul(&keep.affine(-1.0, 1.0)?)?)?;
-                let rest = self.rssm.feature(s, &[AR, NR, AN])?.expect("ar is always on");
-                Tensor::cat(&[rest, nn], D::Minus1)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Tensor::cat(&per_step, 0)
+        let partner = partners(batch, ratio, &mut noise.rng);
+        let steps = full.dim(0)? / batch;
+        // nn's columns come last in `full`, as in [`Rssm::active`] order.
+        let nn_width = self.rssm.feature_dim(&[NN]);
+        let rest_width = full.dim(1)? - nn_width;
+        let rows: Vec<u32> = (0..steps as u32).flat_map(|t| partner.iter().map(move |&j| t * batch as u32 + j)).collect();
+        let keep: Vec<f32> = (0..steps).flat_map(|_| partner.iter().enumerate().map(|(i, &j)| if i as u32 == j { 1.0 } else { 0.0 })).collect();
+        let keep = Tensor::from_vec(keep, (steps * batch, 1), full.device())?;
+        let nn = full.narrow(1, rest_width, nn_width)?;
+        let other = nn.detach().contiguous()?.index_select(&Tensor::new(rows.as_slice(), full.device())?, 0)?;
+        let nn = (nn.broadcast_mul(&keep)? + other.broadcast_mul(&keep.affine(-1.0, 1.0)?)?)?;
+        Tensor::cat(&[full.narrow(1, 0, rest_width)?, nn], D::Minus1)
     }
 
     /// Each block's visualisation decoder on that block's part of the states, stacked.
@@ -220,7 +217,7 @@ impl WorldModel {
         let full = self.stacked(&rollout.states, &all, false)?.expect("ar is always on");
         let sr = self.stacked(&rollout.states, REWARD_RELEVANT, false)?.expect("ar is always on");
 
-        let recon = reconstruction_loss(&self.decoder.forward(&self.decoder_input(&rollout.states, &full, noise)?)?, &x)?;
+        let recon = reconstruction_loss(&self.decoder.forward(&self.decoder_input(&full, b, noise)?)?, &x)?;
         let rewards = tm(&batch.rewards)?.flatten_all()?;
         let not_first = (tm(&batch.first)?.flatten_all()?.neg()? + 1.0)?;
         let reward_nll = ((self.reward.forward(&sr)?.squeeze(1)? - &rewards)?.sqr()? * 0.5)?;
