@@ -251,27 +251,35 @@ fn the_decoder_swap_gives_rows_another_rows_nn_detached() {
 }
 
 #[test]
-fn the_batch_read_is_priced_on_nn_alone() {
+fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
+    use ifactor_cip::world_model::config::ReadScore;
     let replay = dataset(3);
     // Enough rows for a held-out read of nn's 20 columns to be above zero.
     let b = replay.sample(16, 8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
-    // The gradient of each parameter with the batch read priced at lambda.
-    let grads = |lambda: f64| {
-        let mut cfg = small_config();
-        cfg.nn_read_score = ifactor_cip::world_model::config::ReadScore::BatchR2;
-        cfg.nn_sr_own_params = true;
-        cfg.lambda_nn_read = lambda;
-        let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
-        let (total, _, metrics, _) = learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap();
-        assert_eq!(metrics.get("nn_batch_read").is_some_and(|v| v.is_finite()), lambda > 0.0, "{metrics:?}");
-        let g = total.backward().unwrap();
-        learner.params.vars().into_iter().map(|(name, v)| (name, g.get(&v).map(|g| g.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()))).collect::<Vec<_>>()
-    };
-    let (without, with) = (grads(0.0), grads(1.0));
-    let change = |part: &str| -> f64 {
-        without.iter().zip(&with).filter(|((n, _), _)| n.contains(part)).map(|((_, a), (_, b))| a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).sum::<f64>()).sum()
-    };
-    assert!(change("rssm.nn.gru") > 1e-4, "the read does not reach nn's GRU");
-    assert_eq!(change("encoder"), 0.0, "the read reaches the encoder");
-    assert_eq!(change("rssm.ar."), 0.0, "the read reaches ar");
+    for (score, key) in [(ReadScore::BatchR2, "nn_batch_read"), (ReadScore::PooledR2, "nn_pooled_read")] {
+        // The gradient of each parameter with the read priced at lambda, after one batch has
+        // given the pooled read its directions.
+        let grads = |lambda: f64| {
+            let mut cfg = small_config();
+            cfg.nn_read_score = score;
+            cfg.nn_sr_own_params = true;
+            cfg.lambda_nn_read = lambda;
+            let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+            if let (Some(read), (_, _, _, rollout)) = (&learner.estimators.nn_read, learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap()) {
+                let (nn, sr) = learner.model.nn_and_sr_features(&rollout).unwrap().unwrap();
+                read.observe(&nn, &sr).unwrap();
+            }
+            let (total, _, metrics, _) = learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap();
+            assert_eq!(metrics.get(key).is_some_and(|v| v.is_finite() && *v > 0.0), lambda > 0.0, "{metrics:?}");
+            let g = total.backward().unwrap();
+            learner.params.vars().into_iter().map(|(name, v)| (name, g.get(&v).map(|g| g.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1::<f64>().unwrap()))).collect::<Vec<_>>()
+        };
+        let (without, with) = (grads(0.0), grads(1.0));
+        let change = |part: &str| -> f64 {
+            without.iter().zip(&with).filter(|((n, _), _)| n.contains(part)).map(|((_, a), (_, b))| a.iter().flatten().zip(b.iter().flatten()).map(|(x, y)| (x - y).abs()).sum::<f64>()).sum()
+        };
+        assert!(change("rssm.nn.gru") > 1e-4, "{score:?}: the read does not reach nn's GRU");
+        assert_eq!(change("encoder"), 0.0, "{score:?}: the read reaches the encoder");
+        assert_eq!(change("rssm.ar."), 0.0, "{score:?}: the read reaches ar");
+    }
 }

@@ -18,6 +18,7 @@ pub enum ReadScore {
     MeanR2,
     GaussianMi,
     BatchR2,
+    PooledR2,
 }
 
 /// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
@@ -123,6 +124,10 @@ pub struct WorldModelConfig {
     /// which nn cannot lower by adding variance along a read held fixed. At lambda 4 (one
     /// run, 8k env steps) it fell to 0.19 while the probe read the main cartpole from nn
     /// at 0.76: with fewer rows a half than nn has columns, nn dodges it too (Session 21).
+    /// `"pooled_r2"` solves the read inside the graph too, but on the moving moments with
+    /// this batch folded in ([`super::mi::LinearRead::pooled_r2`]): about ten batches at
+    /// decay 0.9, more rows than nn has columns. Its gradient is the batch's share (1 -
+    /// decay) of the pool's, so its lambda is about 1 / (1 - decay) times the others'.
     pub nn_read_score: ReadScore,
     /// Per-update decay of the moving moments the read is solved on (0.99: about 100
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by

@@ -223,31 +223,42 @@ impl LinearRead {
         })
     }
 
+    /// The averages with `x`, `y` folded in as [`LinearRead::observe`] folds a batch, in
+    /// the graph of `x` and `y`: (C_xx, C_xy, C_yy) and the batch's count.
+    fn folded(&self, x: &Tensor, y: &Tensor) -> Result<Folded> {
+        let n = x.dim(0)? as f64;
+        let count = self.count.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1::<f64>()?[0] + 1.0;
+        let a = (1.0 - self.decay).max(1.0 / count);
+        let (bx, by) = (x.mean_keepdim(0)?, y.mean_keepdim(0)?);
+        let (xc, yc) = (x.broadcast_sub(&bx)?, y.broadcast_sub(&by)?);
+        let mean_x = ((&self.mean_x * (1.0 - a))? + (&bx * a)?)?;
+        let mean_y = ((&self.mean_y * (1.0 - a))? + (&by * a)?)?;
+        // C' = (1 - a) (C + d_old e_old^T) + a (C_batch + d_batch e_batch^T), d = mean - mean'.
+        let (dx_old, dy_old, dx_b, dy_b) = ((&self.mean_x - &mean_x)?, (&self.mean_y - &mean_y)?, (&bx - &mean_x)?, (&by - &mean_y)?);
+        let moved = |c: &Tensor, d_old: &Tensor, e_old: &Tensor, uc: &Tensor, vc: &Tensor, d_b: &Tensor, e_b: &Tensor| -> Result<Tensor> {
+            ((c + d_old.t()?.matmul(e_old)?)? * (1.0 - a))? + (((uc.t()?.matmul(vc)? / n)? + d_b.t()?.matmul(e_b)?)? * a)?
+        };
+        Ok(Folded {
+            cxx: moved(&self.cxx, &dx_old, &dx_old, &xc, &xc, &dx_b, &dx_b)?,
+            cxy: moved(&self.cxy, &dx_old, &dy_old, &xc, &yc, &dx_b, &dy_b)?,
+            cyy: moved(&self.cyy, &dy_old, &dy_old, &yc, &yc, &dy_b, &dy_b)?,
+            mean_x,
+            mean_y,
+            count,
+        })
+    }
+
     /// Fold a batch into the averages and solve the read again. A solve that is not finite
     /// leaves the read as it was.
     pub fn observe(&self, x: &Tensor, y: &Tensor) -> Result<()> {
         let (x, y) = (x.detach(), y.detach());
-        let (n, p, q) = (x.dim(0)? as f64, x.dim(1)?, y.dim(1)?);
-        let count = self.count.flatten_all()?.to_vec1::<f32>()?[0] as f64 + 1.0;
-        let a = (1.0 - self.decay).max(1.0 / count);
-        let (bx, by) = (x.mean_keepdim(0)?, y.mean_keepdim(0)?);
-        let (xc, yc) = (x.broadcast_sub(&bx)?, y.broadcast_sub(&by)?);
-        let mx = ((&self.mean_x * (1.0 - a))? + (&bx * a)?)?;
-        let my = ((&self.mean_y * (1.0 - a))? + (&by * a)?)?;
-        // C' = (1 - a) (C + d_old e_old^T) + a (C_batch + d_batch e_batch^T), d = mean - mean'.
-        let (dx_old, dy_old, dx_b, dy_b) = ((&self.mean_x - &mx)?, (&self.mean_y - &my)?, (&bx - &mx)?, (&by - &my)?);
-        let moved = |c: &Tensor, d_old: &Tensor, e_old: &Tensor, uc: &Tensor, vc: &Tensor, d_b: &Tensor, e_b: &Tensor| -> Result<Tensor> {
-            ((c + d_old.t()?.matmul(e_old)?)? * (1.0 - a))? + (((uc.t()?.matmul(vc)? / n)? + d_b.t()?.matmul(e_b)?)? * a)?
-        };
-        let cxx = moved(&self.cxx, &dx_old, &dx_old, &xc, &xc, &dx_b, &dx_b)?;
-        let cxy = moved(&self.cxy, &dx_old, &dy_old, &xc, &yc, &dx_b, &dy_b)?;
-        let cyy = moved(&self.cyy, &dy_old, &dy_old, &yc, &yc, &dy_b, &dy_b)?;
-        for (avg, new) in [(&self.mean_x, &mx), (&self.mean_y, &my), (&self.cxx, &cxx), (&self.cxy, &cxy), (&self.cyy, &cyy)] {
+        let (p, q) = (x.dim(1)?, y.dim(1)?);
+        let f = self.folded(&x, &y)?;
+        for (avg, new) in [(&self.mean_x, &f.mean_x), (&self.mean_y, &f.mean_y), (&self.cxx, &f.cxx), (&self.cxy, &f.cxy), (&self.cyy, &f.cyy)] {
             avg.slice_set(new, 0, 0)?;
         }
-        self.count.slice_set(&Tensor::full(count as f32, (1, 1), x.device())?, 0, 0)?;
-        let f64s = |t: &Tensor| -> Result<Vec<f64>> { t.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1() };
-        let (w, directions, whitened) = canonical(f64s(&cxx)?, &f64s(&cxy)?, f64s(&cyy)?, &f64s(&self.whitened)?, p, q);
+        self.count.slice_set(&Tensor::full(f.count as f32, (1, 1), x.device())?, 0, 0)?;
+        let (w, directions, whitened) = canonical(f64s(&f.cxx)?, &f64s(&f.cxy)?, f64s(&f.cyy)?, &f64s(&self.whitened)?, p, q);
         if w.iter().chain(&directions).chain(&whitened).all(|v| v.is_finite()) {
             let k = directions.len() / q;
             let f32s = |v: Vec<f64>, shape: (usize, usize)| Tensor::from_vec(v.into_iter().map(|v| v as f32).collect::<Vec<_>>(), shape, x.device());
@@ -256,6 +267,23 @@ impl LinearRead {
             self.whitened.slice_set(&f32s(whitened, (q, k))?, 0, 0)?;
         }
         Ok(())
+    }
+
+    /// How much of y's canonical directions a read of this batch pooled with the averages
+    /// explains, solved inside the graph: [`pooled_read_r2`] on the averages with this batch
+    /// folded in as [`LinearRead::observe`] would fold it, y detached. With the preset's
+    /// batches (176 rows) and decay 0.9 the pool holds about ten batches, 1760 rows for nn's
+    /// 140 columns, so unlike [`batch_read_r2`] it is not in the regime where a copy spread
+    /// over more directions reads worse held out; and unlike [`LinearRead::r2`] the read is
+    /// not held fixed, so extra variance along it does not lower it. Its gradient is the
+    /// batch's share, max(1 - decay, 1 / batches), of the pool's. 0 before the first
+    /// [`LinearRead::observe`].
+    pub fn pooled_r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let f = self.folded(x, &y.detach())?;
+        // The ridge is held fixed in the loss: nn could otherwise raise it, and so shrink
+        // the read, by making loud columns louder.
+        let ridge = ridge(&f64s(&f.cxx)?, x.dim(1)?);
+        pooled_read_r2(&f.cxx, &f.cxy, &f.cyy.detach(), &self.directions, ridge)
     }
 
     /// The canonical correlations on this batch: corr(x W b_k, y b_k) for each of the
@@ -304,6 +332,44 @@ pub fn newton_schulz_inverse(a: &Tensor, steps: usize) -> Result<Tensor> {
     Ok(x)
 }
 
+/// [`LinearRead`]'s averages with one batch folded in.
+struct Folded {
+    cxx: Tensor,
+    cxy: Tensor,
+    cyy: Tensor,
+    mean_x: Tensor,
+    mean_y: Tensor,
+    count: f64,
+}
+
+/// [`LinearRead::RIDGE`] of the mean variance of a covariance (D, D, row-major).
+fn ridge(c: &[f64], d: usize) -> f64 {
+    LinearRead::RIDGE * (0..d).map(|i| c[i * d + i]).sum::<f64>() / d as f64 + 1e-8
+}
+
+fn f64s(t: &Tensor) -> Result<Vec<f64>> {
+    t.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()
+}
+
+/// The mean over y's directions b_k (columns of `directions`, (Q, K)) of the share of
+/// b_k^T C_yy b_k that the ridge read of y b_k from x explains, from covariances:
+/// b_k^T C_yx (C_xx + r I)^-1 C_xy b_k / b_k^T C_yy b_k, for the ridge r. For a canonical
+/// direction this is its squared canonical correlation. The inverse is solved exactly off the graph, X_0 = (C_xx + r I)^-1, and enters
+/// as 2 X_0 - X_0 (C_xx + r I) X_0, which equals X_0 and has the inverse's derivative,
+/// -X_0 dC_xx X_0, so the gradient goes through the solve. 0 where the directions are zero.
+pub fn pooled_read_r2(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Tensor, ridge: f64) -> Result<Tensor> {
+    let p = cxx.dim(0)?;
+    let eye = Tensor::eye(p, cxx.dtype(), cxx.device())?;
+    let a = (cxx + (&eye * ridge)?)?;
+    let identity: Vec<f64> = (0..p * p).map(|i| if i / p == i % p { 1.0 } else { 0.0 }).collect();
+    let x0 = Tensor::from_vec(crate::linalg::cholesky_solve(&f64s(&a)?, p, &identity, p), (p, p), cxx.device())?.to_dtype(cxx.dtype())?;
+    let inverse = ((&x0 * 2.0)? - x0.matmul(&a)?.matmul(&x0)?)?;
+    let read = cxy.matmul(directions)?;
+    let explained = (&read * inverse.matmul(&read)?)?.sum(0)?;
+    let total = (directions * cyy.matmul(directions)?)?.sum(0)?;
+    (explained / (total + 1e-12)?)?.mean_all()
+}
+
 /// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
 /// this batch: W = (X_f^T X_f + r I)^-1 X_f^T Y_f on the even rows, scored on the odd ones,
 /// 1 - |Y_s - X_s W|^2 / |Y_s|^2 (the columns of x and y standardised on the batch, each
@@ -348,7 +414,7 @@ fn canonical(mut cxx: Vec<f64>, cxy: &[f64], mut cyy: Vec<f64>, start: &[f64], p
     use crate::linalg::{cholesky, cholesky_solve, matmul, orthonormal_columns, solve_triangular, symmetric_eigen, transpose};
     let k = start.len() / q;
     for (c, d) in [(&mut cxx, p), (&mut cyy, q)] {
-        let ridge = LinearRead::RIDGE * (0..d).map(|i| c[i * d + i]).sum::<f64>() / d as f64 + 1e-8;
+        let ridge = ridge(c, d);
         (0..d).for_each(|i| c[i * d + i] += ridge);
     }
     let w = cholesky_solve(&cxx, p, cxy, q);
@@ -529,6 +595,73 @@ mod tests {
                 let mut v = x.to_vec2::<f64>().unwrap();
                 v[i][j] += d;
                 batch_read_r2(&Tensor::new(v, &Device::Cpu).unwrap(), &y).unwrap().to_scalar::<f64>().unwrap()
+            };
+            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
+            assert!((fd - g[i][j]).abs() < 1e-6 + 1e-4 * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);
+        }
+    }
+
+    /// y (n, 4) standard normal, x (n, 8) = [y + noise of std 0.1, u], u (n, 4) independent
+    /// standard normal: x's first four columns are a copy of y, each read at R^2 1 / 1.01.
+    fn copied(n: usize, rng: &mut impl rand::Rng) -> (Tensor, Tensor) {
+        let mut normal = |k: usize| Tensor::from_vec((0..n * k).map(|_| StandardNormal.sample(rng)).collect::<Vec<f32>>(), (n, k), &Device::Cpu).unwrap();
+        let (y, noise, u) = (normal(4), normal(4), normal(4));
+        (Tensor::cat(&[(&y + (noise * 0.1).unwrap()).unwrap(), u], 1).unwrap(), y)
+    }
+
+    #[test]
+    fn the_pooled_read_finds_a_copy_that_extra_variance_hides_from_the_held_read() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(10);
+        let params = Params::new(8);
+        let read = LinearRead::new(params.builder(&Device::Cpu), 8, 4, 0.9).unwrap();
+        let (x, y) = copied(256, &mut rng);
+        assert_eq!(read.pooled_r2(&x, &y).unwrap().to_scalar::<f32>().unwrap(), 0.0, "no read before the first batch");
+        for _ in 0..30 {
+            let (x, y) = copied(256, &mut rng);
+            read.observe(&x, &y).unwrap();
+        }
+        let (x, y) = copied(256, &mut rng);
+        for (name, r2) in [("held", read.r2(&x, &y).unwrap()), ("pooled", read.pooled_r2(&x, &y).unwrap())] {
+            let r2 = r2.to_scalar::<f32>().unwrap();
+            assert!((r2 - 1.0 / 1.01).abs() < 0.01, "{name} read of the copy: {r2}");
+        }
+        // The dodge: each copied column takes 3 times an independent column that x keeps, so
+        // a read solved on this batch subtracts it again, and the held read does not.
+        // With decay 0 the pool is the batch alone.
+        let params = Params::new(9);
+        let fresh = LinearRead::new(params.builder(&Device::Cpu), 8, 4, 0.0).unwrap();
+        fresh.observe(&x, &y).unwrap();
+        let (x, y) = copied(256, &mut rng);
+        let (copy, u) = (x.narrow(1, 0, 4).unwrap(), x.narrow(1, 4, 4).unwrap());
+        let dodged = Tensor::cat(&[(copy + (&u * 3.0).unwrap()).unwrap(), u], 1).unwrap();
+        let held = fresh.r2(&dodged, &y).unwrap().to_scalar::<f32>().unwrap();
+        let pooled = fresh.pooled_r2(&dodged, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!(held < 0.2, "the held read of the dodged copy: {held}");
+        // Not quite 1 / 1.01: the ridge (1e-3 of the mean variance, now 5.5) shrinks the read
+        // along x_j - 3 u_j, whose variance is about 0.09 of C_xx's scale, by about 6%.
+        assert!(pooled > 0.9, "the pooled read of the dodged copy: {pooled}");
+    }
+
+    #[test]
+    fn the_pooled_read_gradient_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+        let mut normal = |r: usize, c: usize| Tensor::from_vec((0..r * c).map(|_| StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (r, c), &Device::Cpu).unwrap();
+        let x = normal(40, 5);
+        let y = (x.narrow(1, 0, 3).unwrap() + normal(40, 3)).unwrap();
+        let directions = normal(3, 2);
+        let value = |x: &Tensor| {
+            let (xc, yc) = (x.broadcast_sub(&x.mean_keepdim(0).unwrap()).unwrap(), y.broadcast_sub(&y.mean_keepdim(0).unwrap()).unwrap());
+            let cov = |a: &Tensor, b: &Tensor| (a.t().unwrap().matmul(b).unwrap() / 40.0).unwrap();
+            pooled_read_r2(&cov(&xc, &xc), &cov(&xc, &yc), &cov(&yc, &yc), &directions, 0.01).unwrap()
+        };
+        let xv = candle_core::Var::from_tensor(&x).unwrap();
+        let g = value(xv.as_tensor()).backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();
+        let eps = 1e-6;
+        for (i, j) in [(0, 0), (3, 2), (17, 4), (38, 1)] {
+            let bump = |d: f64| {
+                let mut v = x.to_vec2::<f64>().unwrap();
+                v[i][j] += d;
+                value(&Tensor::new(v, &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
             };
             let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
             assert!((fd - g[i][j]).abs() < 1e-6 + 1e-4 * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);

@@ -14,7 +14,8 @@
 //! ([`super::mi::LinearRead::r2`]), or with `nn_read_score = "gaussian_mi"` as
 //! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]),
 //! or with `"batch_r2"` as the held-out R^2 of a read solved on the batch itself
-//! ([`super::mi::batch_read_r2`]).
+//! ([`super::mi::batch_read_r2`]), or with `"pooled_r2"` as the R^2 of a read solved on the
+//! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_r2`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows
@@ -304,6 +305,11 @@ impl WorldModel {
                             let batch_r2 = batch_read_r2(&nn, &sr)?;
                             m.insert("nn_batch_read".into(), batch_r2.to_scalar()?);
                             batch_r2.relu()?
+                        }
+                        ReadScore::PooledR2 => {
+                            let pooled = read.pooled_r2(&nn, &sr)?;
+                            m.insert("nn_pooled_read".into(), pooled.to_scalar()?);
+                            pooled
                         }
                     };
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;
