@@ -19,6 +19,7 @@ pub enum ReadScore {
     GaussianMi,
     BatchR2,
     PooledR2,
+    PooledMi,
 }
 
 /// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
@@ -128,6 +129,9 @@ pub struct WorldModelConfig {
     /// this batch folded in ([`super::mi::LinearRead::pooled_r2`]): about ten batches at
     /// decay 0.9, more rows than nn has columns. Its gradient is the batch's share (1 -
     /// decay) of the pool's, so its lambda is about 1 / (1 - decay) times the others'.
+    /// `"pooled_mi"` weighs the same read's directions as a Gaussian MI,
+    /// -1/2 sum_k log(1 - R^2_k) ([`super::mi::LinearRead::pooled_mi`]): R^2's gradient
+    /// vanishes at a near copy, the MI's does not.
     pub nn_read_score: ReadScore,
     /// Per-update decay of the moving moments the read is solved on (0.99: about 100
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by

@@ -269,21 +269,36 @@ impl LinearRead {
         Ok(())
     }
 
-    /// How much of y's canonical directions a read of this batch pooled with the averages
-    /// explains, solved inside the graph: [`pooled_read_r2`] on the averages with this batch
-    /// folded in as [`LinearRead::observe`] would fold it, y detached. With the preset's
-    /// batches (176 rows) and decay 0.9 the pool holds about ten batches, 1760 rows for nn's
-    /// 140 columns, so unlike [`batch_read_r2`] it is not in the regime where a copy spread
-    /// over more directions reads worse held out; and unlike [`LinearRead::r2`] the read is
-    /// not held fixed, so extra variance along it does not lower it. Its gradient is the
-    /// batch's share, max(1 - decay, 1 / batches), of the pool's. 0 before the first
-    /// [`LinearRead::observe`].
-    pub fn pooled_r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    /// How much of each of y's canonical directions a read of this batch pooled with the
+    /// averages explains, (K,), solved inside the graph: [`pooled_read_shares`] on the
+    /// averages with this batch folded in as [`LinearRead::observe`] would fold it, y
+    /// detached. With the preset's batches (176 rows) and decay 0.9 the pool holds about ten
+    /// batches, 1760 rows for nn's 140 columns, so unlike [`batch_read_r2`] it is not in the
+    /// regime where a copy spread over more directions reads worse held out; and unlike
+    /// [`LinearRead::r2`] the read is not held fixed, so extra variance along it does not
+    /// lower it. Its gradient is the batch's share, max(1 - decay, 1 / batches), of the
+    /// pool's. 0 before the first [`LinearRead::observe`].
+    pub fn pooled_shares(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         let f = self.folded(x, &y.detach())?;
         // The ridge is held fixed in the loss: nn could otherwise raise it, and so shrink
         // the read, by making loud columns louder.
         let ridge = ridge(&f64s(&f.cxx)?, x.dim(1)?);
-        pooled_read_r2(&f.cxx, &f.cxy, &f.cyy.detach(), &self.directions, ridge)
+        pooled_read_shares(&f.cxx, &f.cxy, &f.cyy.detach(), &self.directions, ridge)
+    }
+
+    /// The mean of the [`LinearRead::pooled_shares`].
+    pub fn pooled_r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        self.pooled_shares(x, y)?.mean_all()
+    }
+
+    /// The Gaussian mutual information of the pooled read, -1/2 sum_k log(1 - s_k) over the
+    /// [`LinearRead::pooled_shares`] s_k, in nats. Why not their mean: at the least-squares
+    /// read, R^2 = 1 - |e|^2 / |y|^2 has the gradient 2 e w^T / |y|^2 in x (the read's own
+    /// change drops out), which vanishes as the residual e does, so a near copy sits on a
+    /// plateau of R^2. The log's gradient, e w^T / |e|^2, grows there instead. The ridge keeps
+    /// s_k below 1, so no cap is needed.
+    pub fn pooled_mi(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        shares_mi(&self.pooled_shares(x, y)?)
     }
 
     /// The canonical correlations on this batch: corr(x W b_k, y b_k) for each of the
@@ -342,6 +357,12 @@ struct Folded {
     count: f64,
 }
 
+/// -1/2 sum_k log(1 - s_k): the mutual information of jointly Gaussian pairs whose squared
+/// correlations are the shares s_k, in nats.
+pub fn shares_mi(shares: &Tensor) -> Result<Tensor> {
+    (shares.affine(-1.0, 1.0)?.log()? * -0.5)?.sum_all()
+}
+
 /// [`LinearRead::RIDGE`] of the mean variance of a covariance (D, D, row-major).
 fn ridge(c: &[f64], d: usize) -> f64 {
     LinearRead::RIDGE * (0..d).map(|i| c[i * d + i]).sum::<f64>() / d as f64 + 1e-8
@@ -351,13 +372,14 @@ fn f64s(t: &Tensor) -> Result<Vec<f64>> {
     t.to_dtype(candle_core::DType::F64)?.flatten_all()?.to_vec1()
 }
 
-/// The mean over y's directions b_k (columns of `directions`, (Q, K)) of the share of
+/// For each of y's directions b_k (columns of `directions`, (Q, K)), the share of
 /// b_k^T C_yy b_k that the ridge read of y b_k from x explains, from covariances:
-/// b_k^T C_yx (C_xx + r I)^-1 C_xy b_k / b_k^T C_yy b_k, for the ridge r. For a canonical
-/// direction this is its squared canonical correlation. The inverse is solved exactly off the graph, X_0 = (C_xx + r I)^-1, and enters
-/// as 2 X_0 - X_0 (C_xx + r I) X_0, which equals X_0 and has the inverse's derivative,
-/// -X_0 dC_xx X_0, so the gradient goes through the solve. 0 where the directions are zero.
-pub fn pooled_read_r2(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Tensor, ridge: f64) -> Result<Tensor> {
+/// b_k^T C_yx (C_xx + r I)^-1 C_xy b_k / b_k^T C_yy b_k, for the ridge r, (K,). For a
+/// canonical direction this is its squared canonical correlation. The inverse is solved
+/// exactly off the graph, X_0 = (C_xx + r I)^-1, and enters as 2 X_0 - X_0 (C_xx + r I) X_0,
+/// which equals X_0 and has the inverse's derivative, -X_0 dC_xx X_0, so the gradient goes
+/// through the solve. 0 where the directions are zero.
+pub fn pooled_read_shares(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Tensor, ridge: f64) -> Result<Tensor> {
     let p = cxx.dim(0)?;
     let eye = Tensor::eye(p, cxx.dtype(), cxx.device())?;
     let a = (cxx + (&eye * ridge)?)?;
@@ -367,7 +389,7 @@ pub fn pooled_read_r2(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Ten
     let read = cxy.matmul(directions)?;
     let explained = (&read * inverse.matmul(&read)?)?.sum(0)?;
     let total = (directions * cyy.matmul(directions)?)?.sum(0)?;
-    (explained / (total + 1e-12)?)?.mean_all()
+    explained / (total + 1e-12)?
 }
 
 /// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
@@ -625,6 +647,9 @@ mod tests {
             let r2 = r2.to_scalar::<f32>().unwrap();
             assert!((r2 - 1.0 / 1.01).abs() < 0.01, "{name} read of the copy: {r2}");
         }
+        // Four directions each at 1 - s = 0.01 / 1.01: 4 x 2.30 nats.
+        let mi = read.pooled_mi(&x, &y).unwrap().to_scalar::<f32>().unwrap();
+        assert!((mi - 2.0 * (101f32).ln()).abs() < 0.3, "the pooled MI of the copy: {mi}");
         // The dodge: each copied column takes 3 times an independent column that x keeps, so
         // a read solved on this batch subtracts it again, and the held read does not.
         // With decay 0 the pool is the batch alone.
@@ -643,6 +668,29 @@ mod tests {
     }
 
     #[test]
+    fn the_pooled_mi_pushes_a_near_copy_harder_than_the_pooled_r2() {
+        // x = [y + noise of std sigma, u]: the gradient of the mean R^2 shrinks with the
+        // residual, the MI's grows as it shrinks.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let grad = |score: &dyn Fn(&LinearRead, &Tensor, &Tensor) -> Tensor, sigma: f32, rng: &mut rand_chacha::ChaCha8Rng| {
+            let params = Params::new(10);
+            let read = LinearRead::new(params.builder(&Device::Cpu), 8, 4, 0.0).unwrap();
+            let (x, y) = copied(512, rng);
+            let scale = Tensor::new(&[sigma / 0.1, sigma / 0.1, sigma / 0.1, sigma / 0.1, 1.0, 1.0, 1.0, 1.0], &Device::Cpu).unwrap();
+            let x = (x.broadcast_sub(&y.pad_with_zeros(1, 0, 4).unwrap()).unwrap().broadcast_mul(&scale).unwrap() + y.pad_with_zeros(1, 0, 4).unwrap()).unwrap();
+            read.observe(&x, &y).unwrap();
+            let xv = candle_core::Var::from_tensor(&x).unwrap();
+            score(&read, xv.as_tensor(), &y).backward().unwrap().get(&xv).unwrap().sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap()
+        };
+        let r2 = |r: &LinearRead, x: &Tensor, y: &Tensor| r.pooled_r2(x, y).unwrap();
+        let mi = |r: &LinearRead, x: &Tensor, y: &Tensor| r.pooled_mi(x, y).unwrap();
+        let (r2_loose, r2_near) = (grad(&r2, 1.0, &mut rng), grad(&r2, 0.05, &mut rng));
+        let (mi_loose, mi_near) = (grad(&mi, 1.0, &mut rng), grad(&mi, 0.05, &mut rng));
+        assert!(r2_near < 0.2 * r2_loose, "R^2's gradient at a near copy {r2_near}, at a loose one {r2_loose}");
+        assert!(mi_near > 2.0 * mi_loose, "the MI's gradient at a near copy {mi_near}, at a loose one {mi_loose}");
+    }
+
+    #[test]
     fn the_pooled_read_gradient_matches_finite_differences() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
         let mut normal = |r: usize, c: usize| Tensor::from_vec((0..r * c).map(|_| StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (r, c), &Device::Cpu).unwrap();
@@ -652,7 +700,7 @@ mod tests {
         let value = |x: &Tensor| {
             let (xc, yc) = (x.broadcast_sub(&x.mean_keepdim(0).unwrap()).unwrap(), y.broadcast_sub(&y.mean_keepdim(0).unwrap()).unwrap());
             let cov = |a: &Tensor, b: &Tensor| (a.t().unwrap().matmul(b).unwrap() / 40.0).unwrap();
-            pooled_read_r2(&cov(&xc, &xc), &cov(&xc, &yc), &cov(&yc, &yc), &directions, 0.01).unwrap()
+            pooled_read_shares(&cov(&xc, &xc), &cov(&xc, &yc), &cov(&yc, &yc), &directions, 0.01).unwrap().sum_all().unwrap()
         };
         let xv = candle_core::Var::from_tensor(&x).unwrap();
         let g = value(xv.as_tensor()).backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();

@@ -15,7 +15,8 @@
 //! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]),
 //! or with `"batch_r2"` as the held-out R^2 of a read solved on the batch itself
 //! ([`super::mi::batch_read_r2`]), or with `"pooled_r2"` as the R^2 of a read solved on the
-//! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_r2`]).
+//! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_r2`]), or with
+//! `"pooled_mi"` as that read's Gaussian MI ([`super::mi::LinearRead::pooled_mi`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows
@@ -29,7 +30,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, squared_cross_correlation, Conditional, LinearRead, Target};
+use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, shares_mi, squared_cross_correlation, Conditional, LinearRead, Target};
 use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::cip::augment::partners;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
@@ -306,10 +307,17 @@ impl WorldModel {
                             m.insert("nn_batch_read".into(), batch_r2.to_scalar()?);
                             batch_r2.relu()?
                         }
-                        ReadScore::PooledR2 => {
-                            let pooled = read.pooled_r2(&nn, &sr)?;
+                        ReadScore::PooledR2 | ReadScore::PooledMi => {
+                            let shares = read.pooled_shares(&nn, &sr)?;
+                            let pooled = shares.mean_all()?;
                             m.insert("nn_pooled_read".into(), pooled.to_scalar()?);
-                            pooled
+                            if self.cfg.nn_read_score == ReadScore::PooledMi {
+                                let mi = shares_mi(&shares)?;
+                                m.insert("nn_pooled_mi".into(), mi.to_scalar()?);
+                                mi
+                            } else {
+                                pooled
+                            }
                         }
                     };
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;
