@@ -405,6 +405,8 @@ mod tests {
             (vec!["world_model.nn_read_score=r3"], "world_model.nn_read_score: unknown variant `r3`"),
             (vec!["world_model.nn_read_decay=1"], "world_model.nn_read_decay"),
             (vec!["world_model.decoder_swap_nn=1.5"], "world_model.decoder_swap_nn"),
+            (vec!["world_model.nn_read_batches=0"], "world_model.nn_read_batches"),
+            (vec!["world_model.nn_read_score=recent_mi", "world_model.lambda_nn_read=1"], "world_model.nn_read_score: \"recent_mi\" recomputes"),
         ] {
             let sets: Vec<&str> = sets;
             let e = key_of(load("", &sets));

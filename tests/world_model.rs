@@ -256,7 +256,7 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
     let replay = dataset(3);
     // Enough rows for a held-out read of nn's 20 columns to be above zero.
     let b = replay.sample(16, 8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
-    for (score, key) in [(ReadScore::BatchR2, "nn_batch_read"), (ReadScore::PooledR2, "nn_pooled_read"), (ReadScore::PooledMi, "nn_pooled_mi")] {
+    for (score, key) in [(ReadScore::BatchR2, "nn_batch_read"), (ReadScore::PooledR2, "nn_pooled_read"), (ReadScore::PooledMi, "nn_pooled_mi"), (ReadScore::RecentMi, "nn_recent_mi")] {
         // The gradient of each parameter with the read priced at lambda, after one batch has
         // given the pooled read its directions.
         let grads = |lambda: f64| {

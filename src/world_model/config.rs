@@ -20,6 +20,7 @@ pub enum ReadScore {
     BatchR2,
     PooledR2,
     PooledMi,
+    RecentMi,
 }
 
 /// One value per block, written `{ ar = .., nr = .., an = .., nn = .. }` in a config.
@@ -131,12 +132,22 @@ pub struct WorldModelConfig {
     /// decay) of the pool's, so its lambda is about 1 / (1 - decay) times the others'.
     /// `"pooled_mi"` weighs the same read's directions as a Gaussian MI,
     /// -1/2 sum_k log(1 - R^2_k) ([`super::mi::LinearRead::pooled_mi`]): R^2's gradient
-    /// vanishes at a near copy, the MI's does not.
+    /// vanishes at a near copy, the MI's does not. `"recent_mi"` (with `nn_sr_own_params`)
+    /// prices the Gaussian mutual information of nn's and s^r's features over every
+    /// canonical pair, not only the top 8, on the rows of the last `nn_read_batches`
+    /// batches, nn's features recomputed from their inputs with nn's parameters as they are
+    /// now ([`super::mi::rows_gaussian_mi`], [`super::rssm::Rssm::own_features_of`]). No
+    /// row is older than nn, so nn cannot lower it by drifting; it has more rows than nn has
+    /// columns; and the read is solved in the graph, so added variance does not lower it.
     pub nn_read_score: ReadScore,
     /// Per-update decay of the moving moments the read is solved on (0.99: about 100
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by
     /// moving a copy to directions the last solve did not read.
     pub nn_read_decay: f64,
+    /// How many batches, this one included, `nn_read_score = "recent_mi"` prices (10). The
+    /// rows are not in a checkpoint, so for that many updates after a resume it prices
+    /// fewer.
+    pub nn_read_batches: usize,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
     /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
@@ -203,6 +214,7 @@ impl Default for WorldModelConfig {
             lambda_nn_read: 0.0,
             nn_read_score: ReadScore::MeanR2,
             nn_read_decay: 0.99,
+            nn_read_batches: 10,
             nn_sr_both_sides: false,
             nn_sr_own_params: false,
             decoder_swap_nn: 0.0,
@@ -263,6 +275,12 @@ impl WorldModelConfig {
         }
         if !(0.0..=1.0).contains(&self.decoder_swap_nn) {
             return Err(("world_model.decoder_swap_nn".into(), format!("must be in [0, 1], got {}", self.decoder_swap_nn)));
+        }
+        if self.nn_read_batches == 0 {
+            return Err(("world_model.nn_read_batches".into(), "must be at least 1".into()));
+        }
+        if self.nn_read_score == ReadScore::RecentMi && self.lambda_nn_read > 0.0 && !self.nn_sr_own_params {
+            return Err(("world_model.nn_read_score".into(), "\"recent_mi\" recomputes nn's features with nn's own parameters: set world_model.nn_sr_own_params = true".into()));
         }
         if !(0.0..1.0).contains(&self.nn_read_decay) {
             return Err(("world_model.nn_read_decay".into(), format!("must be in [0, 1), got {}", self.nn_read_decay)));

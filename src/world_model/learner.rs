@@ -3,9 +3,9 @@
 
 use candle_core::Device;
 
-use super::config::WorldModelConfig;
-use super::model::{Estimators, Metrics, WorldModel};
-use super::rssm::Rollout;
+use super::config::{ReadScore, WorldModelConfig};
+use super::model::{step_actions, Estimators, Metrics, WorldModel};
+use super::rssm::{OwnInputs, Rollout};
 use crate::error::Result;
 use crate::train::noise::Noise;
 use crate::train::optim::{clip_grad_norm, Adam, AdamConfig};
@@ -69,6 +69,10 @@ impl WorldModelLearner {
         }
         if let (Some(read), Some((nn, sr))) = (&self.estimators.nn_read, self.model.nn_and_sr_features(&rollout)?) {
             read.observe(&nn, &sr)?;
+            let cfg = &self.model.cfg;
+            if cfg.nn_read_score == ReadScore::RecentMi {
+                self.estimators.remember(OwnInputs::of(&rollout, &step_actions(&batch.prev_actions)?)?, sr, cfg.nn_read_batches);
+            }
         }
         Ok((metrics, rollout))
     }

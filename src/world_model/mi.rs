@@ -286,6 +286,21 @@ impl LinearRead {
         pooled_read_shares(&f.cxx, &f.cxy, &f.cyy.detach(), &self.directions, ridge)
     }
 
+    /// How much of each of y's canonical directions the ridge read of y from x explains,
+    /// (K,), solved inside the graph on these rows alone ([`pooled_read_shares`] on their
+    /// covariances, y detached; the directions are the read's own). Where x holds the
+    /// features of many batches, each recomputed with the parameters as they are now, no
+    /// row is left from an older x, so x cannot lower this by drifting from its past as it
+    /// can [`LinearRead::pooled_shares`].
+    pub fn solved_shares(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
+        let (xc, yc) = (x.broadcast_sub(&x.mean_keepdim(0)?)?, y.detach());
+        let yc = yc.broadcast_sub(&yc.mean_keepdim(0)?)?;
+        let n = x.dim(0)? as f64;
+        let cxx = (xc.t()?.matmul(&xc)? / n)?;
+        let ridge = ridge(&f64s(&cxx)?, x.dim(1)?);
+        pooled_read_shares(&cxx, &(xc.t()?.matmul(&yc)? / n)?, &(yc.t()?.matmul(&yc)? / n)?, &self.directions, ridge)
+    }
+
     /// The mean of the [`LinearRead::pooled_shares`].
     pub fn pooled_r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
         self.pooled_shares(x, y)?.mean_all()
@@ -375,21 +390,53 @@ fn f64s(t: &Tensor) -> Result<Vec<f64>> {
 /// For each of y's directions b_k (columns of `directions`, (Q, K)), the share of
 /// b_k^T C_yy b_k that the ridge read of y b_k from x explains, from covariances:
 /// b_k^T C_yx (C_xx + r I)^-1 C_xy b_k / b_k^T C_yy b_k, for the ridge r, (K,). For a
-/// canonical direction this is its squared canonical correlation. The inverse is solved
-/// exactly off the graph, X_0 = (C_xx + r I)^-1, and enters as 2 X_0 - X_0 (C_xx + r I) X_0,
-/// which equals X_0 and has the inverse's derivative, -X_0 dC_xx X_0, so the gradient goes
-/// through the solve. 0 where the directions are zero.
+/// canonical direction this is its squared canonical correlation. The gradient goes through
+/// the solve ([`ridge_inverse`]). 0 where the directions are zero.
 pub fn pooled_read_shares(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Tensor, ridge: f64) -> Result<Tensor> {
-    let p = cxx.dim(0)?;
-    let eye = Tensor::eye(p, cxx.dtype(), cxx.device())?;
-    let a = (cxx + (&eye * ridge)?)?;
-    let identity: Vec<f64> = (0..p * p).map(|i| if i / p == i % p { 1.0 } else { 0.0 }).collect();
-    let x0 = Tensor::from_vec(crate::linalg::cholesky_solve(&f64s(&a)?, p, &identity, p), (p, p), cxx.device())?.to_dtype(cxx.dtype())?;
-    let inverse = ((&x0 * 2.0)? - x0.matmul(&a)?.matmul(&x0)?)?;
+    let inverse = ridge_inverse(cxx, ridge)?;
     let read = cxy.matmul(directions)?;
     let explained = (&read * inverse.matmul(&read)?)?.sum(0)?;
     let total = (directions * cyy.matmul(directions)?)?.sum(0)?;
     explained / (total + 1e-12)?
+}
+
+/// (A + r I)^-1 of a symmetric positive-definite A (P, P) in the graph of A: solved exactly
+/// off the graph, X_0, it enters as 2 X_0 - X_0 (A + r I) X_0, which equals X_0 and has the
+/// inverse's derivative, -X_0 dA X_0.
+fn ridge_inverse(a: &Tensor, ridge: f64) -> Result<Tensor> {
+    let p = a.dim(0)?;
+    let a = (a + (Tensor::eye(p, a.dtype(), a.device())? * ridge)?)?;
+    let identity: Vec<f64> = (0..p * p).map(|i| if i / p == i % p { 1.0 } else { 0.0 }).collect();
+    let x0 = Tensor::from_vec(crate::linalg::cholesky_solve(&f64s(&a)?, p, &identity, p), (p, p), a.device())?.to_dtype(a.dtype())?;
+    (&x0 * 2.0)? - x0.matmul(&a)?.matmul(&x0)?
+}
+
+/// log det A of a symmetric positive-definite A (P, P) in the graph of A: the value from a
+/// Cholesky factor off the graph, the derivative tr(A^-1 dA) from
+/// tr(sg(A^-1) (A - sg(A))), which is 0.
+fn log_det(a: &Tensor) -> Result<Tensor> {
+    let p = a.dim(0)?;
+    let l = crate::linalg::cholesky(&f64s(a)?, p);
+    let value: f64 = (0..p).map(|i| 2.0 * l[i * p + i].ln()).sum();
+    let inverse = ridge_inverse(&a.detach(), 0.0)?.detach();
+    (inverse * (a - a.detach())?)?.sum_all()? + value
+}
+
+/// The mutual information of x (N, P) and y (N, Q) as if they were jointly Gaussian with
+/// the rows' covariances, in nats: 1/2 log det C_yy - 1/2 log det (C_yy - C_yx C_xx^-1 C_xy),
+/// with ridges of [`LinearRead::RIDGE`] of each side's mean variance, y detached. It is
+/// the sum of -1/2 log(1 - rho_k^2) over every canonical pair, so no direction of y that x
+/// copies goes unpriced. On independent rows it is about P Q / (2 N).
+pub fn rows_gaussian_mi(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let n = x.dim(0)? as f64;
+    let centred = |v: &Tensor| v.broadcast_sub(&v.mean_keepdim(0)?);
+    let (xc, yc) = (centred(x)?, centred(&y.detach())?);
+    let (cxx, cxy) = ((xc.t()?.matmul(&xc)? / n)?, (xc.t()?.matmul(&yc)? / n)?);
+    let cyy = (yc.t()?.matmul(&yc)? / n)?;
+    let q = cyy.dim(0)?;
+    let cyy = (&cyy + (Tensor::eye(q, cyy.dtype(), cyy.device())? * ridge(&f64s(&cyy)?, q))?)?;
+    let residual = (&cyy - cxy.t()?.matmul(&ridge_inverse(&cxx, ridge(&f64s(&cxx)?, x.dim(1)?))?)?.matmul(&cxy)?)?;
+    (log_det(&cyy)? - log_det(&residual)?)? * 0.5
 }
 
 /// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
@@ -568,6 +615,23 @@ mod tests {
         assert!(g.get(&xv).unwrap().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
     }
 
+    /// Assert that autograd's gradient of `f` at x (40, 5) matches central finite differences
+    /// at a few entries, to within `abs + rel |fd|`.
+    fn assert_gradient_matches(f: impl Fn(&Tensor) -> Tensor, x: &Tensor, abs: f64, rel: f64) {
+        let xv = candle_core::Var::from_tensor(x).unwrap();
+        let g = f(xv.as_tensor()).backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();
+        let eps = 1e-6;
+        for (i, j) in [(0, 0), (3, 2), (17, 4), (38, 1)] {
+            let bump = |d: f64| {
+                let mut v = x.to_vec2::<f64>().unwrap();
+                v[i][j] += d;
+                f(&Tensor::new(v, &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
+            };
+            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
+            assert!((fd - g[i][j]).abs() < abs + rel * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);
+        }
+    }
+
     #[test]
     fn newton_schulz_inverts_a_badly_conditioned_matrix() {
         // A = Q diag(1e-3 .. 1) Q^T, 6 x 6: tr(A) / lambda_min is about 2000.
@@ -609,18 +673,7 @@ mod tests {
         let v: Vec<f64> = (0..40 * 5).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect();
         let x = Tensor::from_vec(v, (40, 5), &Device::Cpu).unwrap();
         let y = (x.narrow(1, 0, 2).unwrap() + Tensor::from_vec((0..80).map(|_| rand_distr::StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (40, 2), &Device::Cpu).unwrap()).unwrap();
-        let xv = candle_core::Var::from_tensor(&x).unwrap();
-        let g = batch_read_r2(xv.as_tensor(), &y).unwrap().backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();
-        let eps = 1e-6;
-        for (i, j) in [(0, 0), (3, 2), (17, 4), (38, 1)] {
-            let bump = |d: f64| {
-                let mut v = x.to_vec2::<f64>().unwrap();
-                v[i][j] += d;
-                batch_read_r2(&Tensor::new(v, &Device::Cpu).unwrap(), &y).unwrap().to_scalar::<f64>().unwrap()
-            };
-            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
-            assert!((fd - g[i][j]).abs() < 1e-6 + 1e-4 * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);
-        }
+        assert_gradient_matches(|x| batch_read_r2(x, &y).unwrap(), &x, 1e-6, 1e-4);
     }
 
     /// y (n, 4) standard normal, x (n, 8) = [y + noise of std 0.1, u], u (n, 4) independent
@@ -702,18 +755,35 @@ mod tests {
             let cov = |a: &Tensor, b: &Tensor| (a.t().unwrap().matmul(b).unwrap() / 40.0).unwrap();
             pooled_read_shares(&cov(&xc, &xc), &cov(&xc, &yc), &cov(&yc, &yc), &directions, 0.01).unwrap().sum_all().unwrap()
         };
-        let xv = candle_core::Var::from_tensor(&x).unwrap();
-        let g = value(xv.as_tensor()).backward().unwrap().get(&xv).unwrap().to_vec2::<f64>().unwrap();
-        let eps = 1e-6;
-        for (i, j) in [(0, 0), (3, 2), (17, 4), (38, 1)] {
-            let bump = |d: f64| {
-                let mut v = x.to_vec2::<f64>().unwrap();
-                v[i][j] += d;
-                value(&Tensor::new(v, &Device::Cpu).unwrap()).to_scalar::<f64>().unwrap()
-            };
-            let fd = (bump(eps) - bump(-eps)) / (2.0 * eps);
-            assert!((fd - g[i][j]).abs() < 1e-6 + 1e-4 * fd.abs(), "x[{i}][{j}]: finite difference {fd}, autograd {}", g[i][j]);
-        }
+        assert_gradient_matches(value, &x, 1e-6, 1e-4);
+    }
+
+    #[test]
+    fn the_rows_gaussian_mi_is_the_closed_form_over_every_pair() {
+        // Three pairs (x_k, y_k) with correlations 0.9, 0.6, 0.3 and two columns of y that x
+        // does not carry: the MI is the sum of -1/2 log(1 - rho_k^2) over the pairs, where
+        // the top pair alone would miss 0.26 nats.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(13);
+        let n = 20000;
+        let rho = [0.9f64, 0.6, 0.3];
+        let mut normal = |k: usize| -> Vec<f64> { (0..n * k).map(|_| StandardNormal.sample(&mut rng)).collect() };
+        let (x, e, extra) = (normal(3), normal(3), normal(2));
+        let y: Vec<f64> = (0..n).flat_map(|i| (0..3).map(|k| rho[k] * x[3 * i + k] + (1.0 - rho[k] * rho[k]).sqrt() * e[3 * i + k]).chain([extra[2 * i], extra[2 * i + 1]]).collect::<Vec<_>>()).collect();
+        let (x, y) = (Tensor::from_vec(x, (n, 3), &Device::Cpu).unwrap(), Tensor::from_vec(y, (n, 5), &Device::Cpu).unwrap());
+        let mi = rows_gaussian_mi(&x, &y).unwrap().to_scalar::<f64>().unwrap();
+        let expected: f64 = rho.iter().map(|r| -0.5 * (1.0 - r * r).ln()).sum();
+        assert!((mi - expected).abs() < 0.02, "MI {mi}, expected {expected}");
+    }
+
+    #[test]
+    fn the_rows_gaussian_mi_gradient_matches_finite_differences() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(14);
+        let mut normal = |r: usize, c: usize| Tensor::from_vec((0..r * c).map(|_| StandardNormal.sample(&mut rng)).collect::<Vec<f64>>(), (r, c), &Device::Cpu).unwrap();
+        let x = normal(40, 5);
+        let y = (x.narrow(1, 0, 3).unwrap() + normal(40, 3)).unwrap();
+        // The ridge follows x's variance in the finite difference and is held in the
+        // gradient: a part in 1e3 of C_xx's mean diagonal.
+        assert_gradient_matches(|x| rows_gaussian_mi(x, &y).unwrap(), &x, 1e-4, 1e-2);
     }
 
     #[test]

@@ -24,14 +24,15 @@
 //! The conditions s_t-1 and s^r_t enter the estimators detached. The MI terms use steps t >= 1
 //! of each window, where s_t-1 is a real posterior state.
 
-use std::collections::BTreeMap;
+use std::cell::RefCell;
+use std::collections::{BTreeMap, VecDeque};
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, shares_mi, squared_cross_correlation, Conditional, LinearRead, Target};
-use super::rssm::{Dist, Rollout, Rssm, State, REWARD_RELEVANT};
+use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, rows_gaussian_mi, shares_mi, squared_cross_correlation, Conditional, LinearRead, Target};
+use super::rssm::{Dist, OwnInputs, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::cip::augment::partners;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::{Act, Mlp};
@@ -59,6 +60,27 @@ pub struct Estimators {
     reward_given_sr: Option<Conditional>,
     /// The ridge read of s^r's posterior features from nn's (with `lambda_nn_read`).
     pub nn_read: Option<LinearRead>,
+    /// The last batches' inputs of nn's features and s^r's features, newest last (with
+    /// `nn_read_score = "recent_mi"`): what [`Estimators::remember`] keeps.
+    recent: RefCell<VecDeque<(OwnInputs, Tensor)>>,
+}
+
+impl Estimators {
+    /// Keep a batch's rows for `nn_read_score = "recent_mi"`, dropping the oldest beyond
+    /// `keep - 1`, so that with the next batch's own rows the read sees `keep` batches.
+    pub fn remember(&self, inputs: OwnInputs, sr: Tensor, keep: usize) {
+        let mut recent = self.recent.borrow_mut();
+        recent.push_back((inputs, sr.detach()));
+        while recent.len() >= keep {
+            recent.pop_front();
+        }
+    }
+}
+
+/// The actions that led to each step's frames, (B, T, A) -> T tensors (B, A).
+pub fn step_actions(prev_actions: &Tensor) -> Result<Vec<Tensor>> {
+    let actions = prev_actions.transpose(0, 1)?.contiguous()?;
+    (0..actions.dim(0)?).map(|i| actions.get(i)).collect()
 }
 
 pub struct WorldModel {
@@ -115,6 +137,7 @@ impl WorldModel {
             action_given_state: baseline("action_given_state", mi_a && unctrl > 0, full, action)?,
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
             nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, self.cfg.nn_read_decay)?) } else { None },
+            recent: RefCell::new(VecDeque::new()),
         })
     }
 
@@ -168,8 +191,7 @@ impl WorldModel {
     /// time-major network input (T * B, 3, H, W), the actions per step, and the rollout.
     pub fn observe(&self, obs: &Tensor, prev_actions: &Tensor, noise: &mut Noise) -> Result<(Tensor, Vec<Tensor>, Rollout)> {
         let (x, embeds) = self.embed(obs)?;
-        let actions = prev_actions.transpose(0, 1)?.contiguous()?;
-        let actions: Vec<Tensor> = (0..obs.dim(1)?).map(|i| actions.get(i)).collect::<Result<_>>()?;
+        let actions = step_actions(prev_actions)?;
         let rollout = self.rssm.observe(&embeds, &actions, noise)?;
         Ok((x, actions, rollout))
     }
@@ -318,6 +340,16 @@ impl WorldModel {
                             } else {
                                 pooled
                             }
+                        }
+                        ReadScore::RecentMi => {
+                            let now = OwnInputs::of(&rollout, &prev_actions)?;
+                            let recent = est.recent.borrow();
+                            let inputs = OwnInputs::cat(&recent.iter().map(|(i, _)| i).chain([&now]).collect::<Vec<_>>())?;
+                            let ys = Tensor::cat(&recent.iter().map(|(_, y)| y).chain([&sr]).collect::<Vec<_>>(), 0)?;
+                            let x = self.rssm.own_features_of(NN, &inputs)?.expect("nn is on");
+                            let mi = rows_gaussian_mi(&x, &ys)?;
+                            m.insert("nn_recent_mi".into(), mi.to_scalar()?);
+                            mi
                         }
                     };
                     total = (total + (value * self.cfg.lambda_nn_read)?)?;

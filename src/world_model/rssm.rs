@@ -253,17 +253,17 @@ impl Rssm {
     /// only b's own parameters, its transition and its rows of the posterior's output
     /// layer. None if b is off.
     pub fn own_features(&self, b: usize, rollout: &Rollout, prev_actions: &[Tensor]) -> Result<Option<Tensor>> {
+        self.own_features_of(b, &OwnInputs::of(rollout, prev_actions)?)
+    }
+
+    /// [`Rssm::own_features`] on inputs kept from any rollout: the features that block b's
+    /// parameters, as they are now, give those rows.
+    pub fn own_features_of(&self, b: usize, inputs: &OwnInputs) -> Result<Option<Tensor>> {
         let Some(j) = self.slot(b) else { return Ok(None) };
         let (offset, s) = (self.stoch_offset(j), self.stoch[j]);
         let mean_rows = Linear::new(self.posterior_out.weight().narrow(0, offset, s)?, self.posterior_out.bias().map(|b| b.narrow(0, offset, s)).transpose()?);
-        let per_step = (1..rollout.states.len())
-            .map(|t| {
-                let h = self.deter_step(j, &rollout.states[t - 1].detach(), &prev_actions[t].detach())?;
-                let mean = mean_rows.forward(&rollout.posterior_hidden[t].detach())?;
-                Tensor::cat(&[h, mean], D::Minus1)
-            })
-            .collect::<Result<Vec<_>>>()?;
-        Tensor::cat(&per_step, 0).map(Some)
+        let h = self.deter_step(j, &inputs.prev, &inputs.prev_action)?;
+        Tensor::cat(&[h, mean_rows.forward(&inputs.hidden)?], D::Minus1).map(Some)
     }
 
     /// One imagined step under the priors of all blocks.
@@ -271,6 +271,40 @@ impl Rssm {
         let (h, priors) = self.prior(prev, action)?;
         let z = priors.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
         Ok(State { h, z })
+    }
+}
+
+/// What [`Rssm::own_features_of`] reads at steps t >= 1 of a rollout, detached and stacked
+/// time-major: the state of t-1, the action a_t-1 and the posterior's hidden layer at t.
+pub struct OwnInputs {
+    pub prev: State,
+    pub prev_action: Tensor,
+    pub hidden: Tensor,
+}
+
+impl OwnInputs {
+    pub fn of(rollout: &Rollout, prev_actions: &[Tensor]) -> Result<Self> {
+        let steps = rollout.states.len();
+        let detached = |v: &[Tensor]| Tensor::cat(v, 0).map(|t| t.detach());
+        Ok(OwnInputs {
+            prev: State::cat(&rollout.states[..steps - 1])?.detach(),
+            prev_action: detached(&prev_actions[1..steps])?,
+            hidden: detached(&rollout.posterior_hidden[1..steps])?,
+        })
+    }
+
+    /// The rows of several, stacked in order.
+    pub fn cat(parts: &[&OwnInputs]) -> Result<Self> {
+        let join = |pick: &dyn Fn(&OwnInputs) -> &Tensor| Tensor::cat(&parts.iter().map(|p| pick(p)).collect::<Vec<_>>(), 0);
+        Ok(OwnInputs {
+            prev: State::cat(&parts.iter().map(|p| p.prev.clone()).collect::<Vec<_>>())?,
+            prev_action: join(&|p| &p.prev_action)?,
+            hidden: join(&|p| &p.hidden)?,
+        })
+    }
+
+    pub fn rows(&self) -> Result<usize> {
+        self.hidden.dim(0)
     }
 }
 
