@@ -428,6 +428,10 @@ fn log_det(a: &Tensor) -> Result<Tensor> {
 /// the sum of -1/2 log(1 - rho_k^2) over every canonical pair, so no direction of y that x
 /// copies goes unpriced. On independent rows it is about P Q / (2 N).
 pub fn rows_gaussian_mi(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    // In f64: where x reads y almost exactly, C_yy - C_yx C_xx^-1 C_xy is a small
+    // difference of large terms, and in f32 its rounding can leave it indefinite.
+    let dtype = x.dtype();
+    let (x, y) = (&x.to_dtype(candle_core::DType::F64)?, &y.to_dtype(candle_core::DType::F64)?);
     let n = x.dim(0)? as f64;
     let centred = |v: &Tensor| v.broadcast_sub(&v.mean_keepdim(0)?);
     let (xc, yc) = (centred(x)?, centred(&y.detach())?);
@@ -436,7 +440,7 @@ pub fn rows_gaussian_mi(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     let q = cyy.dim(0)?;
     let cyy = (&cyy + (Tensor::eye(q, cyy.dtype(), cyy.device())? * ridge(&f64s(&cyy)?, q))?)?;
     let residual = (&cyy - cxy.t()?.matmul(&ridge_inverse(&cxx, ridge(&f64s(&cxx)?, x.dim(1)?))?)?.matmul(&cxy)?)?;
-    (log_det(&cyy)? - log_det(&residual)?)? * 0.5
+    ((log_det(&cyy)? - log_det(&residual)?)? * 0.5)?.to_dtype(dtype)
 }
 
 /// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
