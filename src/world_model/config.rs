@@ -127,11 +127,11 @@ pub struct WorldModelConfig {
     /// run, 8k env steps) it fell to 0.19 while the probe read the main cartpole from nn
     /// at 0.76: with fewer rows a half than nn has columns, nn dodges it too (Session 21).
     /// `"pooled_r2"` solves the read inside the graph too, but on the moving moments with
-    /// this batch folded in ([`super::mi::LinearRead::pooled_r2`]): about ten batches at
+    /// this batch folded in ([`super::mi::LinearRead::pooled_shares`]): about ten batches at
     /// decay 0.9, more rows than nn has columns. Its gradient is the batch's share (1 -
     /// decay) of the pool's, so its lambda is about 1 / (1 - decay) times the others'.
     /// `"pooled_mi"` weighs the same read's directions as a Gaussian MI,
-    /// -1/2 sum_k log(1 - R^2_k) ([`super::mi::LinearRead::pooled_mi`]): R^2's gradient
+    /// -1/2 sum_k log(1 - R^2_k) ([`super::mi::shares_mi`]): R^2's gradient
     /// vanishes at a near copy, the MI's does not. `"recent_mi"` (with `nn_sr_own_params`)
     /// prices the Gaussian mutual information of nn's and s^r's features over every
     /// canonical pair, not only the top 8, on the rows of the last `nn_read_batches`

@@ -286,36 +286,6 @@ impl LinearRead {
         pooled_read_shares(&f.cxx, &f.cxy, &f.cyy.detach(), &self.directions, ridge)
     }
 
-    /// How much of each of y's canonical directions the ridge read of y from x explains,
-    /// (K,), solved inside the graph on these rows alone ([`pooled_read_shares`] on their
-    /// covariances, y detached; the directions are the read's own). Where x holds the
-    /// features of many batches, each recomputed with the parameters as they are now, no
-    /// row is left from an older x, so x cannot lower this by drifting from its past as it
-    /// can [`LinearRead::pooled_shares`].
-    pub fn solved_shares(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        let (xc, yc) = (x.broadcast_sub(&x.mean_keepdim(0)?)?, y.detach());
-        let yc = yc.broadcast_sub(&yc.mean_keepdim(0)?)?;
-        let n = x.dim(0)? as f64;
-        let cxx = (xc.t()?.matmul(&xc)? / n)?;
-        let ridge = ridge(&f64s(&cxx)?, x.dim(1)?);
-        pooled_read_shares(&cxx, &(xc.t()?.matmul(&yc)? / n)?, &(yc.t()?.matmul(&yc)? / n)?, &self.directions, ridge)
-    }
-
-    /// The mean of the [`LinearRead::pooled_shares`].
-    pub fn pooled_r2(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        self.pooled_shares(x, y)?.mean_all()
-    }
-
-    /// The Gaussian mutual information of the pooled read, -1/2 sum_k log(1 - s_k) over the
-    /// [`LinearRead::pooled_shares`] s_k, in nats. Why not their mean: at the least-squares
-    /// read, R^2 = 1 - |e|^2 / |y|^2 has the gradient 2 e w^T / |y|^2 in x (the read's own
-    /// change drops out), which vanishes as the residual e does, so a near copy sits on a
-    /// plateau of R^2. The log's gradient, e w^T / |e|^2, grows there instead. The ridge keeps
-    /// s_k below 1, so no cap is needed.
-    pub fn pooled_mi(&self, x: &Tensor, y: &Tensor) -> Result<Tensor> {
-        shares_mi(&self.pooled_shares(x, y)?)
-    }
-
     /// The canonical correlations on this batch: corr(x W b_k, y b_k) for each of the
     /// [`LinearRead::TOP`] canonical directions b_k, (K,), W and B held fixed so that the
     /// gradient reaches x alone. Where the read is the least-squares one these are the
@@ -373,7 +343,12 @@ struct Folded {
 }
 
 /// -1/2 sum_k log(1 - s_k): the mutual information of jointly Gaussian pairs whose squared
-/// correlations are the shares s_k, in nats.
+/// correlations are the shares s_k, in nats (`nn_read_score = "pooled_mi"` on the
+/// [`LinearRead::pooled_shares`]). Why not their mean: at the least-squares read,
+/// R^2 = 1 - |e|^2 / |y|^2 has the gradient 2 e w^T / |y|^2 in x (the read's own change
+/// drops out), which vanishes as the residual e does, so a near copy sits on a plateau of
+/// R^2. The log's gradient, e w^T / |e|^2, grows there instead. The ridge keeps the shares
+/// below 1, so no cap is needed.
 pub fn shares_mi(shares: &Tensor) -> Result<Tensor> {
     (shares.affine(-1.0, 1.0)?.log()? * -0.5)?.sum_all()
 }
@@ -391,7 +366,7 @@ fn f64s(t: &Tensor) -> Result<Vec<f64>> {
 /// b_k^T C_yy b_k that the ridge read of y b_k from x explains, from covariances:
 /// b_k^T C_yx (C_xx + r I)^-1 C_xy b_k / b_k^T C_yy b_k, for the ridge r, (K,). For a
 /// canonical direction this is its squared canonical correlation. The gradient goes through
-/// the solve ([`ridge_inverse`]). 0 where the directions are zero.
+/// the solve (`ridge_inverse`). 0 where the directions are zero.
 pub fn pooled_read_shares(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: &Tensor, ridge: f64) -> Result<Tensor> {
     let inverse = ridge_inverse(cxx, ridge)?;
     let read = cxy.matmul(directions)?;
@@ -400,14 +375,21 @@ pub fn pooled_read_shares(cxx: &Tensor, cxy: &Tensor, cyy: &Tensor, directions: 
     explained / (total + 1e-12)?
 }
 
+/// A^-1 from A's Cholesky factor L (P, P, row-major): L^-T L^-1.
+fn inverse_from_cholesky(l: &[f64], p: usize) -> Vec<f64> {
+    use crate::linalg::solve_triangular;
+    let identity: Vec<f64> = (0..p * p).map(|i| if i / p == i % p { 1.0 } else { 0.0 }).collect();
+    solve_triangular(l, p, &solve_triangular(l, p, &identity, p, false), p, true)
+}
+
 /// (A + r I)^-1 of a symmetric positive-definite A (P, P) in the graph of A: solved exactly
 /// off the graph, X_0, it enters as 2 X_0 - X_0 (A + r I) X_0, which equals X_0 and has the
 /// inverse's derivative, -X_0 dA X_0.
 fn ridge_inverse(a: &Tensor, ridge: f64) -> Result<Tensor> {
     let p = a.dim(0)?;
     let a = (a + (Tensor::eye(p, a.dtype(), a.device())? * ridge)?)?;
-    let identity: Vec<f64> = (0..p * p).map(|i| if i / p == i % p { 1.0 } else { 0.0 }).collect();
-    let x0 = Tensor::from_vec(crate::linalg::cholesky_solve(&f64s(&a)?, p, &identity, p), (p, p), a.device())?.to_dtype(a.dtype())?;
+    let l = crate::linalg::cholesky(&f64s(&a)?, p);
+    let x0 = Tensor::from_vec(inverse_from_cholesky(&l, p), (p, p), a.device())?.to_dtype(a.dtype())?;
     (&x0 * 2.0)? - x0.matmul(&a)?.matmul(&x0)?
 }
 
@@ -418,13 +400,13 @@ fn log_det(a: &Tensor) -> Result<Tensor> {
     let p = a.dim(0)?;
     let l = crate::linalg::cholesky(&f64s(a)?, p);
     let value: f64 = (0..p).map(|i| 2.0 * l[i * p + i].ln()).sum();
-    let inverse = ridge_inverse(&a.detach(), 0.0)?.detach();
+    let inverse = Tensor::from_vec(inverse_from_cholesky(&l, p), (p, p), a.device())?.to_dtype(a.dtype())?;
     (inverse * (a - a.detach())?)?.sum_all()? + value
 }
 
 /// The mutual information of x (N, P) and y (N, Q) as if they were jointly Gaussian with
 /// the rows' covariances, in nats: 1/2 log det C_yy - 1/2 log det (C_yy - C_yx C_xx^-1 C_xy),
-/// with ridges of [`LinearRead::RIDGE`] of each side's mean variance, y detached. It is
+/// with ridges of `LinearRead::RIDGE` of each side's mean variance, y detached. It is
 /// the sum of -1/2 log(1 - rho_k^2) over every canonical pair, so no direction of y that x
 /// copies goes unpriced. On independent rows it is about P Q / (2 N).
 pub fn rows_gaussian_mi(x: &Tensor, y: &Tensor) -> Result<Tensor> {
@@ -694,18 +676,18 @@ mod tests {
         let params = Params::new(8);
         let read = LinearRead::new(params.builder(&Device::Cpu), 8, 4, 0.9).unwrap();
         let (x, y) = copied(256, &mut rng);
-        assert_eq!(read.pooled_r2(&x, &y).unwrap().to_scalar::<f32>().unwrap(), 0.0, "no read before the first batch");
+        assert_eq!(read.pooled_shares(&x, &y).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "no read before the first batch");
         for _ in 0..30 {
             let (x, y) = copied(256, &mut rng);
             read.observe(&x, &y).unwrap();
         }
         let (x, y) = copied(256, &mut rng);
-        for (name, r2) in [("held", read.r2(&x, &y).unwrap()), ("pooled", read.pooled_r2(&x, &y).unwrap())] {
+        for (name, r2) in [("held", read.r2(&x, &y).unwrap()), ("pooled", read.pooled_shares(&x, &y).unwrap().mean_all().unwrap())] {
             let r2 = r2.to_scalar::<f32>().unwrap();
             assert!((r2 - 1.0 / 1.01).abs() < 0.01, "{name} read of the copy: {r2}");
         }
         // Four directions each at 1 - s = 0.01 / 1.01: 4 x 2.30 nats.
-        let mi = read.pooled_mi(&x, &y).unwrap().to_scalar::<f32>().unwrap();
+        let mi = shares_mi(&read.pooled_shares(&x, &y).unwrap()).unwrap().to_scalar::<f32>().unwrap();
         assert!((mi - 2.0 * (101f32).ln()).abs() < 0.3, "the pooled MI of the copy: {mi}");
         // The dodge: each copied column takes 3 times an independent column that x keeps, so
         // a read solved on this batch subtracts it again, and the held read does not.
@@ -717,7 +699,7 @@ mod tests {
         let (copy, u) = (x.narrow(1, 0, 4).unwrap(), x.narrow(1, 4, 4).unwrap());
         let dodged = Tensor::cat(&[(copy + (&u * 3.0).unwrap()).unwrap(), u], 1).unwrap();
         let held = fresh.r2(&dodged, &y).unwrap().to_scalar::<f32>().unwrap();
-        let pooled = fresh.pooled_r2(&dodged, &y).unwrap().to_scalar::<f32>().unwrap();
+        let pooled = fresh.pooled_shares(&dodged, &y).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
         assert!(held < 0.2, "the held read of the dodged copy: {held}");
         // Not quite 1 / 1.01: the ridge (1e-3 of the mean variance, now 5.5) shrinks the read
         // along x_j - 3 u_j, whose variance is about 0.09 of C_xx's scale, by about 6%.
@@ -739,8 +721,8 @@ mod tests {
             let xv = candle_core::Var::from_tensor(&x).unwrap();
             score(&read, xv.as_tensor(), &y).backward().unwrap().get(&xv).unwrap().sqr().unwrap().sum_all().unwrap().sqrt().unwrap().to_scalar::<f32>().unwrap()
         };
-        let r2 = |r: &LinearRead, x: &Tensor, y: &Tensor| r.pooled_r2(x, y).unwrap();
-        let mi = |r: &LinearRead, x: &Tensor, y: &Tensor| r.pooled_mi(x, y).unwrap();
+        let r2 = |r: &LinearRead, x: &Tensor, y: &Tensor| r.pooled_shares(x, y).unwrap().mean_all().unwrap();
+        let mi = |r: &LinearRead, x: &Tensor, y: &Tensor| shares_mi(&r.pooled_shares(x, y).unwrap()).unwrap();
         let (r2_loose, r2_near) = (grad(&r2, 1.0, &mut rng), grad(&r2, 0.05, &mut rng));
         let (mi_loose, mi_near) = (grad(&mi, 1.0, &mut rng), grad(&mi, 0.05, &mut rng));
         assert!(r2_near < 0.2 * r2_loose, "R^2's gradient at a near copy {r2_near}, at a loose one {r2_loose}");

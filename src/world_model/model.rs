@@ -15,8 +15,8 @@
 //! -1/2 sum_k log(1 - rho_k^2) over those pairs ([`super::mi::LinearRead::gaussian_mi`]),
 //! or with `"batch_r2"` as the held-out R^2 of a read solved on the batch itself
 //! ([`super::mi::batch_read_r2`]), or with `"pooled_r2"` as the R^2 of a read solved on the
-//! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_r2`]), or with
-//! `"pooled_mi"` as that read's Gaussian MI ([`super::mi::LinearRead::pooled_mi`]).
+//! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_shares`]), or with
+//! `"pooled_mi"` as that read's Gaussian MI ([`super::mi::shares_mi`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows

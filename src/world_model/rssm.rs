@@ -302,10 +302,6 @@ impl OwnInputs {
             hidden: join(&|p| &p.hidden)?,
         })
     }
-
-    pub fn rows(&self) -> Result<usize> {
-        self.hidden.dim(0)
-    }
 }
 
 /// A posterior rollout over a sequence: per time step, the state and both distributions.
