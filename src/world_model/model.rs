@@ -16,7 +16,10 @@
 //! or with `"batch_r2"` as the held-out R^2 of a read solved on the batch itself
 //! ([`super::mi::batch_read_r2`]), or with `"pooled_r2"` as the R^2 of a read solved on the
 //! moving moments with this batch folded in ([`super::mi::LinearRead::pooled_shares`]), or with
-//! `"pooled_mi"` as that read's Gaussian MI ([`super::mi::shares_mi`]).
+//! `"pooled_mi"` as that read's Gaussian MI ([`super::mi::shares_mi`]), or with
+//! `"recent_mi"` as the Gaussian MI over every canonical pair, on the rows of the last
+//! `nn_read_batches` batches with nn's features recomputed ([`super::mi::rows_gaussian_mi`],
+//! [`Estimators::remember`]).
 //! With `nn_sr_own_params` these two terms see nn's features recomputed from detached
 //! inputs, so that they move nn's own parameters alone ([`super::rssm::Rssm::own_features`]).
 //! With `decoder_swap_nn` > 0, recon reads another row's nn on that fraction of the rows
