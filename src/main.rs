@@ -26,8 +26,9 @@ enum Command {
         /// A TOML preset from configs/.
         #[arg(long, value_name = "FILE.toml", required_unless_present = "resume", conflicts_with = "resume")]
         config: Option<PathBuf>,
-        /// Override a config key, e.g. --set train.batch=16 (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE", conflicts_with = "resume")]
+        /// Override a config key, e.g. --set train.batch=16 (repeatable). With --resume, only
+        /// train.env_steps, to lengthen the run.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
         set: Vec<String>,
         /// The run directory (default runs/<preset>-<task>-<timestamp>).
         #[arg(long, required_if_eq("resume", "true"))]
@@ -231,6 +232,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 let latest = ifactor_cip::train::checkpoint::latest(dir)?;
                 let steps = ifactor_cip::train::checkpoint::read_state(&latest)?["env_steps"].as_u64().unwrap_or(0);
+                let cfg = if set.is_empty() { cfg } else { RunDir::lengthen(dir, &set, steps)? };
                 let mut run = RunDir::resume(dir, steps)?;
                 ifactor_cip::train::pixel_run::train(&cfg, &mut run, true)?;
             } else {

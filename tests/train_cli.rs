@@ -162,6 +162,19 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     assert!(stdout.contains("cartpole_factors: return ") && stdout.contains(" over 2 episodes"), "{stdout}");
     let bytes = std::fs::read(&gif).unwrap();
     assert!(bytes.starts_with(b"GIF89a") && whole.join("videos").read_dir().unwrap().count() == 1);
+
+    // A finished run goes on with --resume and a longer train.env_steps; no other key may change.
+    for (set, message) in [("world_model.lr=1", "world_model.lr: --resume continues a run with its own config"), ("train.env_steps=400", "train.env_steps: 400 is not past the latest checkpoint's 400 env steps")] {
+        let out = cip(&["train", "--resume", "--logdir", whole.to_str().unwrap(), "--set", set]);
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.code() == Some(1) && stderr.contains(message), "{set}: {stderr}");
+    }
+    assert_eq!(rows(&whole), a, "a refused resume leaves the run as it was");
+    let out = cip(&["train", "--resume", "--logdir", whole.to_str().unwrap(), "--set", "train.env_steps=500"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let longer = rows(&whole);
+    assert!(longer.starts_with(&a) && longer.last().and_then(|r| r.get("env_steps")).and_then(|v| v.as_f64()) == Some(500.0), "{:?}", longer.last());
+    assert!(std::fs::read_to_string(whole.join("config.toml")).unwrap().contains("env_steps = 500"));
     std::fs::remove_dir_all(base).ok();
 }
 

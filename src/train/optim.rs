@@ -57,7 +57,7 @@ impl Adam {
     }
 
     /// One update from the gradients; variables without a gradient are left as they are.
-    /// On the CPU each f32 variable is updated in place in three passes ([`fused`]);
+    /// On the CPU each f32 variable is updated in place in three passes (`fused`);
     /// elsewhere with tensor ops (a dozen element-wise passes and allocations).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step_with(grads, true)

@@ -79,6 +79,26 @@ impl RunDir {
         Ok(RunDir { path: path.to_path_buf(), rows, events })
     }
 
+    /// `cip train --resume --set train.env_steps=N`: the run goes on past the length it was
+    /// started with. The length is the one key a resumed run may change, the rest being the
+    /// run's own; it must be past `at`, the latest checkpoint's env steps, and is written to
+    /// the run's config.toml, so that a later resume or probe reads it.
+    pub fn lengthen(path: &Path, sets: &[String], at: u64) -> Result<Config> {
+        for s in sets {
+            let key = s.split_once('=').map_or(s.as_str(), |(k, _)| k).trim();
+            if key != "train.env_steps" {
+                return Err(Error::config(key, "--resume continues a run with its own config; only train.env_steps (to lengthen it) can be --set"));
+            }
+        }
+        let file = path.join("config.toml");
+        let cfg = Config::load(&file, sets)?;
+        if cfg.train.env_steps as u64 <= at {
+            return Err(Error::config("train.env_steps", format!("{} is not past the latest checkpoint's {at} env steps", cfg.train.env_steps)));
+        }
+        write_atomic(&file, cfg.to_toml()?.as_bytes())?;
+        Ok(cfg)
+    }
+
     /// Append a row to metrics.jsonl, rewrite metrics.csv (columns: the union of keys), and
     /// write every value to TensorBoard at step `env_steps` (or the row's index).
     pub fn log(&mut self, row: Row) -> Result<()> {

@@ -305,7 +305,7 @@ impl LinearRead {
 
     /// The Gaussian mutual information of the read's canonical pairs on this batch,
     /// -1/2 sum_k log(1 - rho_k^2) in nats, continued above rho_k^2 = c =
-    /// [`LinearRead::MAX_SQUARED_CORRELATION`] by its tangent in rho^2, so that an exact copy
+    /// `LinearRead::MAX_SQUARED_CORRELATION` by its tangent in rho^2, so that an exact copy
     /// costs a finite amount and a near one still has a gradient:
     /// -1/2 log(1 - min(rho^2, c)) + 1/2 max(rho^2 - c, 0) / (1 - c).
     /// A clamp at c instead gave no gradient at all to the pairs closest to a copy.
