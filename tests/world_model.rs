@@ -256,7 +256,9 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
     let replay = dataset(3);
     // Enough rows for a held-out read of nn's 20 columns to be above zero.
     let b = replay.sample(16, 8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
-    for (score, key) in [(ReadScore::BatchR2, "nn_batch_read"), (ReadScore::PooledR2, "nn_pooled_read"), (ReadScore::PooledMi, "nn_pooled_mi"), (ReadScore::RecentMi, "nn_recent_mi")] {
+    // The last case prices an with nn (`nn_read_an`): the read then reaches an's own
+    // parameters too, and still neither ar nor the encoder.
+    for (score, key, with_an) in [(ReadScore::BatchR2, "nn_batch_read", false), (ReadScore::PooledR2, "nn_pooled_read", false), (ReadScore::PooledMi, "nn_pooled_mi", false), (ReadScore::RecentMi, "nn_recent_mi", false), (ReadScore::RecentMi, "nn_recent_mi", true)] {
         // The gradient of each parameter with the read priced at lambda, after one batch has
         // given the pooled read its directions.
         let grads = |lambda: f64| {
@@ -264,6 +266,7 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
             cfg.nn_read_score = score;
             cfg.nn_sr_own_params = true;
             cfg.lambda_nn_read = lambda;
+            cfg.nn_read_an = with_an;
             let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
             if let (Some(read), (_, _, _, rollout)) = (&learner.estimators.nn_read, learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap()) {
                 let (nn, sr) = learner.model.nn_and_sr_features(&rollout).unwrap().unwrap();
@@ -281,5 +284,6 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
         assert!(change("rssm.nn.gru") > 1e-4, "{score:?}: the read does not reach nn's GRU");
         assert_eq!(change("encoder"), 0.0, "{score:?}: the read reaches the encoder");
         assert_eq!(change("rssm.ar."), 0.0, "{score:?}: the read reaches ar");
+        assert_eq!(change("rssm.an.gru") > 1e-4, with_an, "{score:?}, an priced: {with_an}: {}", change("rssm.an.gru"));
     }
 }

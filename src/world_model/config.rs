@@ -148,6 +148,12 @@ pub struct WorldModelConfig {
     /// rows are not in a checkpoint, so for that many updates after a resume it prices
     /// fewer.
     pub nn_read_batches: usize,
+    /// `nn_read_score = "recent_mi"` prices an's features together with nn's, I([an, nn];
+    /// s^r), not nn's alone (false by default; not in DESIGN 3.4). Priced on nn alone under
+    /// `nn_sr_both_sides`, the second cartpole of `cartpole_factors` left nn and s^r and
+    /// settled in an, the one reward-irrelevant block nothing priced (docs/world_model.md,
+    /// Session 23). an's features, like nn's, are recomputed with its own parameters.
+    pub nn_read_an: bool,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
     /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
@@ -215,6 +221,7 @@ impl Default for WorldModelConfig {
             nn_read_score: ReadScore::MeanR2,
             nn_read_decay: 0.99,
             nn_read_batches: 10,
+            nn_read_an: false,
             nn_sr_both_sides: false,
             nn_sr_own_params: false,
             decoder_swap_nn: 0.0,
@@ -281,6 +288,12 @@ impl WorldModelConfig {
         }
         if self.nn_read_score == ReadScore::RecentMi && self.lambda_nn_read > 0.0 && !self.nn_sr_own_params {
             return Err(("world_model.nn_read_score".into(), "\"recent_mi\" recomputes nn's features with nn's own parameters: set world_model.nn_sr_own_params = true".into()));
+        }
+        if self.nn_read_an && self.nn_read_score != ReadScore::RecentMi {
+            return Err(("world_model.nn_read_an".into(), "prices an with nn only under world_model.nn_read_score = \"recent_mi\"".into()));
+        }
+        if self.nn_read_an && !self.blocks.an.on() {
+            return Err(("world_model.nn_read_an".into(), "the an block is off (world_model.blocks.an)".into()));
         }
         if !(0.0..1.0).contains(&self.nn_read_decay) {
             return Err(("world_model.nn_read_decay".into(), format!("must be in [0, 1), got {}", self.nn_read_decay)));

@@ -349,7 +349,10 @@ impl WorldModel {
                             let recent = est.recent.borrow();
                             let inputs = OwnInputs::cat(&recent.iter().map(|(i, _)| i).chain([&now]).collect::<Vec<_>>())?;
                             let ys = Tensor::cat(&recent.iter().map(|(_, y)| y).chain([&sr]).collect::<Vec<_>>(), 0)?;
-                            let x = self.rssm.own_features_of(NN, &inputs)?.expect("nn is on");
+                            let mut x = self.rssm.own_features_of(NN, &inputs)?.expect("nn is on");
+                            if self.cfg.nn_read_an {
+                                x = Tensor::cat(&[x, self.rssm.own_features_of(AN, &inputs)?.expect("validated: an is on")], D::Minus1)?;
+                            }
                             let mi = rows_gaussian_mi(&x, &ys)?;
                             m.insert("nn_recent_mi".into(), mi.to_scalar()?);
                             mi
