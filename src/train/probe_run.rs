@@ -1,6 +1,6 @@
 //! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
-//! episodes, regress every ground-truth factor group on every block ([h, z], and z alone as
-//! `<block>.z`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
+//! episodes, regress every ground-truth factor group on every block ([h, z], z alone as
+//! `<block>.z`, and random ReLU features of [h, z] as `<block>.rf`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
 //! frames beside the full reconstruction and each block's; and where the decoder draws each
 //! block from ([`crate::world_model::reliance`]: `decoder_reliance` in `probe.json`,
 //! `plots/probe_reliance.png`).
@@ -22,7 +22,7 @@ use crate::train::noise::Noise;
 use crate::train::plots;
 use crate::world_model::config::BLOCKS;
 use crate::world_model::learner::WorldModelLearner;
-use crate::world_model::probe::{r2_table, R2Table};
+use crate::world_model::probe::{r2_table, random_relu_features, R2Table};
 use crate::world_model::reliance::decoder_reliance;
 use crate::world_model::rssm::State;
 
@@ -129,6 +129,12 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
     if is_train.iter().all(|&t| t) || !is_train.iter().any(|&t| t) {
         return Err(Error::Msg("probe: need at least 2 episodes (a train and a held-out part)".into()));
     }
+    // A third row per block, `<block>.rf`: the ridge on random ReLU features of [h, z], which
+    // reads what the block holds in a form no linear map does.
+    for (j, &b) in model.rssm.active.iter().enumerate() {
+        let rf = random_relu_features(&features[BLOCKS[b]], &is_train, RANDOM_FEATURES, j as u64);
+        features.insert(format!("{}.rf", BLOCKS[b]), rf);
+    }
     let table = r2_table(&features, &factors, &episode, &is_train);
     print_table(&table);
     let plots_dir = run.join("plots");
@@ -148,6 +154,9 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
     println!("wrote {}, and probe.png, probe_recon.png and probe_reliance.png in {}", run.join("probe.json").display(), plots_dir.display());
     Ok(table)
 }
+
+/// Random ReLU features per block for the `.rf` rows.
+const RANDOM_FEATURES: usize = 400;
 
 /// Frames the decoder-reliance maps average over (from the first episodes).
 const RELIANCE_ROWS: usize = 512;

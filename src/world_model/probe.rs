@@ -198,6 +198,34 @@ pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<S
         })
         .collect()
 }
+
+/// Random ReLU features of each row, ReLU(W x + b), for a read that is not linear: a ridge on
+/// enough of them approximates any smooth function of x (random-feature regression, Rahimi
+/// and Recht 2007). x is centred on the fitting rows (`is_train`) and scaled by the root of
+/// their mean column variance, one scale for all columns, as the ridge penalty is (a per-
+/// column scale would blow up columns that hardly vary in the fitting episodes). W is
+/// N(0, 1/d), b is U(-1, 1), both drawn from `seed`.
+pub fn random_relu_features(x: &[Vec<f64>], is_train: &[bool], k: usize, seed: u64) -> Vec<Vec<f64>> {
+    use rand::{Rng, SeedableRng};
+    use rand_distr::{Distribution, Normal};
+    let d = x[0].len();
+    let fit: Vec<&Vec<f64>> = x.iter().zip(is_train).filter(|(_, &t)| t).map(|(r, _)| r).collect();
+    let n = fit.len().max(1) as f64;
+    let mean: Vec<f64> = (0..d).map(|i| fit.iter().map(|r| r[i]).sum::<f64>() / n).collect();
+    let var = (0..d).map(|i| fit.iter().map(|r| (r[i] - mean[i]).powi(2)).sum::<f64>() / n).sum::<f64>() / d as f64;
+    let scale = var.sqrt().max(1e-12);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let normal = Normal::new(0.0, 1.0 / (d as f64).sqrt()).expect("a positive std");
+    let w: Vec<Vec<f64>> = (0..k).map(|_| (0..d).map(|_| normal.sample(&mut rng)).collect()).collect();
+    let b: Vec<f64> = (0..k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    x.iter()
+        .map(|r| {
+            let z: Vec<f64> = r.iter().zip(&mean).map(|(v, m)| (v - m) / scale).collect();
+            w.iter().zip(&b).map(|(wk, bk)| (wk.iter().zip(&z).map(|(a, c)| a * c).sum::<f64>() + bk).max(0.0)).collect()
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,5 +267,20 @@ mod tests {
         let (narrow, wide) = (t["narrow"]["y"].mean, t["wide"]["y"].mean);
         assert!(narrow > 0.85, "{t:?}");
         assert!(wide > narrow - 0.05, "{t:?}");
+    }
+
+    /// y = x0^2 - x1^2 has no linear part on a symmetric x, so the ridge reads it at about 0,
+    /// and a ridge on random ReLU features of x reads it almost exactly.
+    #[test]
+    fn random_relu_features_read_what_the_ridge_cannot() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let (episode, train) = episodes();
+        let x: Vec<Vec<f64>> = (0..1200).map(|_| (0..4).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let y: Vec<Vec<f64>> = x.iter().map(|r| vec![r[0] * r[0] - r[1] * r[1]]).collect();
+        let rf = random_relu_features(&x, &train, 200, 0);
+        assert!(rf.len() == 1200 && rf.iter().all(|r| r.len() == 200 && r.iter().all(|v| *v >= 0.0)));
+        let t = r2_table(&[("x".to_string(), x), ("x.rf".to_string(), rf)].into(), &[("y".to_string(), y)].into(), &episode, &train);
+        assert!(t["x"]["y"].mean.abs() < 0.05, "{t:?}");
+        assert!(t["x.rf"]["y"].mean > 0.9, "{t:?}");
     }
 }
