@@ -152,7 +152,11 @@ pub struct WorldModelConfig {
     /// s^r), not nn's alone (false by default; not in DESIGN 3.4). Priced on nn alone under
     /// `nn_sr_both_sides`, the second cartpole of `cartpole_factors` left nn and s^r and
     /// settled in an, the one reward-irrelevant block nothing priced (docs/world_model.md,
-    /// Session 23). an's features, like nn's, are recomputed with its own parameters.
+    /// Session 23). an's features, like nn's, are recomputed with its own parameters. Use
+    /// more `nn_read_batches` with it, since the term then reads more columns: at 20, ar and
+    /// both linear cross terms met their targets at 20k env steps on seeds 0 and 1, while nn
+    /// read the second cartpole at only 0.54 and 0.26 and an gave up the light; at 10, ar
+    /// took the second cartpole (Session 24).
     pub nn_read_an: bool,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
