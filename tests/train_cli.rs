@@ -108,8 +108,10 @@ const TINY_AGENT: &[&str] = &[
     "--set", "eval.every=200", "--set", "eval.episodes=2",
     "--set", "world_model.pixels.depth=4", "--set", "world_model.hidden=32", "--set", "world_model.vis_frames=4",
     "--set", "world_model.head_hidden=[16]", "--set", "actor_critic.hidden=[16]", "--set", "actor_critic.horizon=4",
-    // The nn read keeps running moments: a resumed run must get them back from the checkpoint.
-    "--set", "world_model.lambda_nn_read=1",
+    // The nn read keeps running moments, and recent_mi the rows of its last batches: a
+    // resumed run must get both back from the checkpoint.
+    "--set", "world_model.lambda_nn_read=1", "--set", "world_model.nn_read_score=recent_mi", "--set", "world_model.nn_sr_own_params=true",
+    "--set", "world_model.nn_read_batches=3",
 ];
 
 fn train_agent(dir: &Path) -> std::process::Command {

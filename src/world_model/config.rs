@@ -144,9 +144,8 @@ pub struct WorldModelConfig {
     /// batches). A lower decay makes the read follow nn faster, so that nn cannot lower it by
     /// moving a copy to directions the last solve did not read.
     pub nn_read_decay: f64,
-    /// How many batches, this one included, `nn_read_score = "recent_mi"` prices (10). The
-    /// rows are not in a checkpoint, so for that many updates after a resume it prices
-    /// fewer.
+    /// How many batches, this one included, `nn_read_score = "recent_mi"` prices (10). A
+    /// checkpoint keeps the stored rows (`recent_rows.safetensors`).
     pub nn_read_batches: usize,
     /// `nn_read_score = "recent_mi"` prices an's features together with nn's, I([an, nn];
     /// s^r), not nn's alone (false by default; not in DESIGN 3.4). Priced on nn alone under

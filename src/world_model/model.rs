@@ -28,9 +28,9 @@
 //! of each window, where s_t-1 is a real posterior state.
 
 use std::cell::RefCell;
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::{BTreeMap, HashMap, VecDeque};
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
@@ -66,6 +66,8 @@ pub struct Estimators {
     /// The last batches' inputs of nn's features and s^r's features, newest last (with
     /// `nn_read_score = "recent_mi"`): what [`Estimators::remember`] keeps.
     recent: RefCell<VecDeque<(OwnInputs, Tensor)>>,
+    /// Where the estimators live, and restored rows go.
+    device: Device,
 }
 
 impl Estimators {
@@ -77,6 +79,39 @@ impl Estimators {
         while recent.len() >= keep {
             recent.pop_front();
         }
+    }
+
+    /// The rows [`Estimators::remember`] keeps, as named tensors for a checkpoint, so that a
+    /// resumed run prices what the uninterrupted one did: for the k-th batch, oldest first,
+    /// `k.h.j` and `k.z.j` (the state of t-1, per active block j), `k.action`, `k.hidden`
+    /// and `k.sr`.
+    pub fn recent_rows(&self) -> HashMap<String, Tensor> {
+        let mut rows = HashMap::new();
+        for (k, (inputs, sr)) in self.recent.borrow().iter().enumerate() {
+            for (j, (h, z)) in inputs.prev.h.iter().zip(&inputs.prev.z).enumerate() {
+                rows.insert(format!("{k}.h.{j}"), h.clone());
+                rows.insert(format!("{k}.z.{j}"), z.clone());
+            }
+            rows.insert(format!("{k}.action"), inputs.prev_action.clone());
+            rows.insert(format!("{k}.hidden"), inputs.hidden.clone());
+            rows.insert(format!("{k}.sr"), sr.clone());
+        }
+        rows
+    }
+
+    /// Replace the kept rows by those of [`Estimators::recent_rows`].
+    pub fn restore_recent_rows(&self, rows: &HashMap<String, Tensor>) -> Result<()> {
+        let get = |name: String| {
+            rows.get(&name).map(|t| t.to_device(&self.device)).unwrap_or_else(|| Err(candle_core::Error::Msg(format!("the checkpoint's recent rows lack {name}"))))
+        };
+        let mut recent = VecDeque::new();
+        for k in (0..).take_while(|k| rows.contains_key(&format!("{k}.sr"))) {
+            let blocks: Vec<usize> = (0..).take_while(|j| rows.contains_key(&format!("{k}.h.{j}"))).collect();
+            let prev = State { h: blocks.iter().map(|j| get(format!("{k}.h.{j}"))).collect::<Result<_>>()?, z: blocks.iter().map(|j| get(format!("{k}.z.{j}"))).collect::<Result<_>>()? };
+            recent.push_back((OwnInputs { prev, prev_action: get(format!("{k}.action"))?, hidden: get(format!("{k}.hidden"))? }, get(format!("{k}.sr"))?));
+        }
+        *self.recent.borrow_mut() = recent;
+        Ok(())
     }
 }
 
@@ -141,6 +176,7 @@ impl WorldModel {
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
             nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, self.cfg.nn_read_decay)?) } else { None },
             recent: RefCell::new(VecDeque::new()),
+            device: vb.device().clone(),
         })
     }
 
