@@ -86,6 +86,28 @@ fn every_parameter_gets_a_finite_nonzero_gradient() {
 }
 
 #[test]
+fn overshooting_adds_a_prior_term_per_block_after_the_one_step_terms() {
+    let replay = dataset(0);
+    let loss = |cfg: &WorldModelConfig| {
+        let learner = WorldModelLearner::new(cfg, 2, true, 0, &Device::Cpu).unwrap();
+        let (total, _, metrics, _) = learner.model.loss(&batch(&replay, 1), &learner.estimators, &mut Noise::new(0)).unwrap();
+        let grads = total.backward().unwrap();
+        let grad_of = |part: &str| learner.params.vars().into_iter().filter(|(n, _)| n.contains(part)).map(|(_, v)| grads.get(&v).map_or(0.0, |g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())).sum::<f32>();
+        (metrics, grad_of("rssm.nn.prior_out"))
+    };
+    let (plain, plain_grad) = loss(&small_config());
+    let (over, over_grad) = loss(&WorldModelConfig { overshoot: 3, ..small_config() });
+    for b in ["ar", "nr", "an", "nn"] {
+        let kl = over[&format!("kl_overshoot_{b}")];
+        assert!(kl.is_finite() && kl > 0.0, "{b}: {kl}");
+        assert!(!plain.contains_key(&format!("kl_overshoot_{b}")));
+        // The one-step terms come first and see the same draws.
+        assert_eq!(plain[&format!("kl_{b}")], over[&format!("kl_{b}")]);
+    }
+    assert!(over_grad > plain_grad && plain_grad > 0.0, "nn's prior: {plain_grad} -> {over_grad}");
+}
+
+#[test]
 fn losses_fall_on_a_fixed_dataset() {
     let cfg = small_config();
     let mut learner = WorldModelLearner::new(&cfg, 2, true, 3, &Device::Cpu).unwrap();

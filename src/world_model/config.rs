@@ -187,6 +187,14 @@ pub struct WorldModelConfig {
     /// and nn's GRU cannot carry a copy of s^r. On `cartpole_factors` nn's own z then holds
     /// the copy instead (docs/world_model.md, Session 17).
     pub closed_irrelevant: bool,
+    /// Latent overshooting (PlaNet, Hafner et al. 2019, Eq. 7; not in DESIGN 3.4), the
+    /// longest distance d it prices (0: off, the default). Each block's prior is rolled
+    /// open-loop from the posterior state of step s for d = 2..=overshoot steps, with the
+    /// actions taken, and pays `beta a dynamics_scale mean max(KL(sg(q_s+d) || p_d), f)`,
+    /// averaged over the distances: the dynamics term of the KL, at longer range. A body
+    /// that moves less than a pixel a frame hardly changes the next frame, so a one-step
+    /// prior gains little from knowing its velocity; over several steps it gains more.
+    pub overshoot: usize,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
@@ -229,6 +237,7 @@ impl Default for WorldModelConfig {
             nn_sr_own_params: false,
             decoder_swap_nn: 0.0,
             closed_irrelevant: false,
+            overshoot: 0,
             min_std: 0.1,
             continuation: false,
             cont_scale: 1.0,
@@ -285,6 +294,9 @@ impl WorldModelConfig {
         }
         if !(0.0..=1.0).contains(&self.decoder_swap_nn) {
             return Err(("world_model.decoder_swap_nn".into(), format!("must be in [0, 1], got {}", self.decoder_swap_nn)));
+        }
+        if self.overshoot == 1 {
+            return Err(("world_model.overshoot".into(), "1 is the one-step KL every block already pays: use 0 (off) or at least 2".into()));
         }
         if self.nn_read_batches == 0 {
             return Err(("world_model.nn_read_batches".into(), "must be at least 1".into()));

@@ -269,6 +269,32 @@ impl WorldModel {
         self.vis.iter().zip(&self.rssm.active).map(|(dec, &b)| Ok((b, dec.forward(&self.stacked(states, &[b], false)?.expect("active"))?))).collect()
     }
 
+    /// The latent-overshooting loss (`world_model.overshoot`, PlaNet Eq. 7): per block,
+    /// `beta a dynamics_scale mean max(KL(sg(q_t) || p(z_t | s_t-d)), f)`, averaged over the
+    /// distances d in 2..=overshoot. Logs each block's mean KL over the distances as
+    /// `kl_overshoot_<block>`.
+    fn overshooting(&self, rollout: &Rollout, prev_actions: &[Tensor], noise: &mut Noise, m: &mut Metrics) -> Result<Tensor> {
+        let rolled = self.rssm.overshoot(rollout, prev_actions, self.cfg.overshoot, noise)?;
+        let mut total = Tensor::zeros((), candle_core::DType::F32, prev_actions[0].device())?;
+        if rolled.is_empty() {
+            return Ok(total);
+        }
+        let distances = rolled.len() as f64;
+        for (j, &blk) in self.rssm.active.iter().enumerate() {
+            let w = self.cfg.kl.get(blk);
+            let mut kl = 0.0f64;
+            for (d, priors) in &rolled {
+                let target = Dist::cat(&rollout.posteriors[*d..].iter().map(|q| &q[j]).collect::<Vec<_>>())?.detach();
+                let per_row = target.kl(&priors[j])?;
+                kl += per_row.mean_all()?.to_scalar::<f32>()? as f64 / distances;
+                let term = (per_row.maximum(w.free_nats)?.mean_all()? * (w.beta * self.cfg.kl_balance * w.dynamics_scale / distances))?;
+                total = (total + term)?;
+            }
+            m.insert(format!("kl_overshoot_{}", BLOCKS[blk]), kl as f32);
+        }
+        Ok(total)
+    }
+
     /// The model loss and the estimators' fitting loss for one batch, with every term in
     /// `metrics`. Also returns the posterior rollout (for the agent's start states).
     pub fn loss(&self, batch: &Batch, est: &Estimators, noise: &mut Noise) -> Result<(Tensor, Tensor, Metrics, Rollout)> {
@@ -302,6 +328,9 @@ impl WorldModel {
             let (kl, balanced) = Dist::balanced_kl(&posts, &priors, self.cfg.kl_balance, w.dynamics_scale, w.free_nats)?;
             m.insert(format!("kl_{}", BLOCKS[blk]), kl.to_scalar()?);
             total = (total + (balanced * w.beta)?)?;
+        }
+        if self.cfg.overshoot >= 2 {
+            total = (total + self.overshooting(&rollout, &prev_actions, noise, &mut m)?)?;
         }
 
         // Mutual-information terms over steps 1..T: s_t-1 is a real posterior there.

@@ -81,6 +81,12 @@ impl Dist {
     pub fn detach(&self) -> Dist {
         Dist { mean: self.mean.detach(), std: self.std.detach() }
     }
+
+    /// The rows of several, stacked in order.
+    pub fn cat(dists: &[&Dist]) -> Result<Dist> {
+        let join = |pick: &dyn Fn(&Dist) -> &Tensor| Tensor::cat(&dists.iter().map(|d| pick(d)).collect::<Vec<_>>(), 0);
+        Ok(Dist { mean: join(&|d| &d.mean)?, std: join(&|d| &d.std)? })
+    }
 }
 
 /// The latent state: h and z of every active block, in [`Rssm::active`] order.
@@ -266,6 +272,27 @@ impl Rssm {
         Tensor::cat(&[h, mean_rows.forward(&inputs.hidden)?], D::Minus1).map(Some)
     }
 
+    /// Latent overshooting (PlaNet, Hafner et al. 2019, Eq. 7): from the posterior state of
+    /// every step s, roll the priors open-loop with the actions taken, and return, for each
+    /// distance d in 2..=distance that fits the window, d and every block's prior of steps
+    /// d..T given the state of step s = t - d, stacked time-major ((T - d) B rows). The start
+    /// states keep their gradient.
+    pub fn overshoot(&self, rollout: &Rollout, prev_actions: &[Tensor], distance: usize, noise: &mut Noise) -> Result<Vec<(usize, Vec<Dist>)>> {
+        let (steps, batch) = (rollout.states.len(), prev_actions[0].dim(0)?);
+        let mut state = State::cat(&rollout.states[..steps.saturating_sub(1)])?;
+        let mut out = Vec::new();
+        for d in 1..distance.min(steps.saturating_sub(1)) + 1 {
+            let rows = (steps - d) * batch;
+            let prev = State { h: state.h.iter().map(|t| t.narrow(0, 0, rows)).collect::<Result<_>>()?, z: state.z.iter().map(|t| t.narrow(0, 0, rows)).collect::<Result<_>>()? };
+            let (h, priors) = self.prior(&prev, &Tensor::cat(&prev_actions[d..], 0)?)?;
+            state = State { h, z: priors.iter().map(|p| p.sample(noise)).collect::<Result<_>>()? };
+            if d >= 2 {
+                out.push((d, priors));
+            }
+        }
+        Ok(out)
+    }
+
     /// One imagined step under the priors of all blocks.
     pub fn imagine(&self, prev: &State, action: &Tensor, noise: &mut Noise) -> Result<State> {
         let (h, priors) = self.prior(prev, action)?;
@@ -432,6 +459,32 @@ mod tests {
         for b in [AR, AN] {
             assert_ne!(before[b], after[b], "prior of {} ignores the action", BLOCKS[b]);
         }
+    }
+
+    #[test]
+    fn the_overshooting_prior_of_step_t_at_distance_d_reads_the_actions_of_t_d_plus_1_to_t() {
+        let (rssm, _, _, mut noise) = setup();
+        let (steps, batch) = (6, 2);
+        let embeds: Vec<Tensor> = (0..steps).map(|_| noise.normal(&(batch, 16).into(), &Device::Cpu).unwrap()).collect();
+        let actions: Vec<Tensor> = (0..steps).map(|_| noise.normal(&(batch, 3).into(), &Device::Cpu).unwrap()).collect();
+        let rollout = rssm.observe(&embeds, &actions, &mut noise).unwrap();
+        let rolled = |actions: &[Tensor]| rssm.overshoot(&rollout, actions, 4, &mut Noise::new(9)).unwrap();
+        let base = rolled(&actions);
+        assert_eq!(base.iter().map(|(d, _)| *d).collect::<Vec<_>>(), vec![2, 3, 4]);
+        // ar's prior at step t and distance d, for each t in d..T.
+        let ar_rows = |priors: &[Dist], d: usize| -> Vec<Vec<u32>> { (0..steps - d).map(|s| bits(&priors[AR].mean.narrow(0, s * batch, batch).unwrap())).collect() };
+        let k = 3;
+        let mut changed = actions.clone();
+        changed[k] = (&changed[k] + 1.0).unwrap();
+        for ((d, before), (_, after)) in base.iter().zip(rolled(&changed)) {
+            assert_eq!(before[AR].mean.dims(), &[(steps - d) * batch, rssm.stoch[0]]);
+            for (s, (b, a)) in ar_rows(before, *d).iter().zip(ar_rows(&after, *d)).enumerate() {
+                let t = s + d;
+                assert_eq!(b != &a, (t + 1 - d..=t).contains(&k), "distance {d}, step {t}: a_{k} changed it: {}", b != &a);
+            }
+        }
+        // The window's own length bounds the distance.
+        assert_eq!(rssm.overshoot(&rollout, &actions, 10, &mut Noise::new(9)).unwrap().last().unwrap().0, steps - 1);
     }
 
     #[test]
