@@ -273,6 +273,21 @@ fn the_decoder_swap_gives_rows_another_rows_nn_detached() {
 }
 
 #[test]
+fn nn_read_features_add_random_features_to_what_recent_mi_prices() {
+    use ifactor_cip::world_model::config::ReadScore;
+    let replay = dataset(3);
+    let b = replay.sample(16, 8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
+    let mi = |features: usize| {
+        let cfg = WorldModelConfig { nn_read_score: ReadScore::RecentMi, nn_sr_own_params: true, lambda_nn_read: 1.0, nn_read_features: features, ..small_config() };
+        let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
+        learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap().2["nn_recent_mi"]
+    };
+    // Columns of x added can only raise the Gaussian MI with s^r.
+    let (plain, with) = (mi(0), mi(16));
+    assert!(with > plain + 0.1, "{plain} -> {with}");
+}
+
+#[test]
 fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
     use ifactor_cip::world_model::config::ReadScore;
     let replay = dataset(3);
@@ -280,7 +295,9 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
     let b = replay.sample(16, 8, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
     // The last case prices an with nn (`nn_read_an`): the read then reaches an's own
     // parameters too, and still neither ar nor the encoder.
-    for (score, key, with_an) in [(ReadScore::BatchR2, "nn_batch_read", false), (ReadScore::PooledR2, "nn_pooled_read", false), (ReadScore::PooledMi, "nn_pooled_mi", false), (ReadScore::RecentMi, "nn_recent_mi", false), (ReadScore::RecentMi, "nn_recent_mi", true)] {
+    // The last case also prices random ReLU features of [nn, an] (`nn_read_features`).
+    let cases = [(ReadScore::BatchR2, "nn_batch_read", false, 0), (ReadScore::PooledR2, "nn_pooled_read", false, 0), (ReadScore::PooledMi, "nn_pooled_mi", false, 0), (ReadScore::RecentMi, "nn_recent_mi", false, 0), (ReadScore::RecentMi, "nn_recent_mi", true, 0), (ReadScore::RecentMi, "nn_recent_mi", true, 16)];
+    for (score, key, with_an, features) in cases {
         // The gradient of each parameter with the read priced at lambda, after one batch has
         // given the pooled read its directions.
         let grads = |lambda: f64| {
@@ -289,6 +306,7 @@ fn the_reads_solved_in_the_graph_are_priced_on_nn_alone() {
             cfg.nn_sr_own_params = true;
             cfg.lambda_nn_read = lambda;
             cfg.nn_read_an = with_an;
+            cfg.nn_read_features = features;
             let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
             if let (Some(read), (_, _, _, rollout)) = (&learner.estimators.nn_read, learner.model.loss(&b, &learner.estimators, &mut Noise::new(0)).unwrap()) {
                 let (nn, sr) = learner.model.nn_and_sr_features(&rollout).unwrap().unwrap();

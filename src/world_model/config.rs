@@ -157,6 +157,14 @@ pub struct WorldModelConfig {
     /// read the second cartpole at only 0.54 and 0.26 and an gave up the light; at 10, ar
     /// took the second cartpole (Session 24).
     pub nn_read_an: bool,
+    /// `nn_read_score = "recent_mi"` prices, beside the reward-irrelevant features x
+    /// themselves, this many random ReLU features of them (0 by default; not in DESIGN
+    /// 3.4): the fixed map of the probe's `.rf` rows ([`super::probe::RandomRelu`]). The
+    /// Gaussian MI prices only what a linear map of x shares with s^r, and under the linear
+    /// term nn kept a copy of the main cartpole that the `.rf` read finds and the ridge
+    /// does not (docs/world_model.md, Session 24). The term's bias on independent rows
+    /// grows with the columns, so raise `nn_read_batches` with it.
+    pub nn_read_features: usize,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
     /// nn. On `cartpole_factors` (read at lambda 10, one seed) the read fell to about 0.24,
@@ -233,6 +241,7 @@ impl Default for WorldModelConfig {
             nn_read_decay: 0.99,
             nn_read_batches: 10,
             nn_read_an: false,
+            nn_read_features: 0,
             nn_sr_both_sides: false,
             nn_sr_own_params: false,
             decoder_swap_nn: 0.0,
@@ -306,6 +315,9 @@ impl WorldModelConfig {
         }
         if self.nn_read_an && self.nn_read_score != ReadScore::RecentMi {
             return Err(("world_model.nn_read_an".into(), "prices an with nn only under world_model.nn_read_score = \"recent_mi\"".into()));
+        }
+        if self.nn_read_features > 0 && self.nn_read_score != ReadScore::RecentMi {
+            return Err(("world_model.nn_read_features".into(), "prices random features only under world_model.nn_read_score = \"recent_mi\"".into()));
         }
         if self.nn_read_an && !self.blocks.an.on() {
             return Err(("world_model.nn_read_an".into(), "the an block is off (world_model.blocks.an)".into()));

@@ -425,6 +425,19 @@ pub fn rows_gaussian_mi(x: &Tensor, y: &Tensor) -> Result<Tensor> {
     ((log_det(&cyy)? - log_det(&residual)?)? * 0.5)?.to_dtype(dtype)
 }
 
+/// x (N, D) beside its random ReLU features ReLU(x' W + b) (`world_model.nn_read_features`),
+/// with `relu` = (W (D, K), b (K)) the probe's fixed map ([`super::probe::RandomRelu`]), and
+/// x' = x centred on its rows and scaled by the root of their mean column variance, both
+/// held fixed in the graph. Their Gaussian MI with y ([`rows_gaussian_mi`]) then prices a
+/// copy of y that only a nonlinear read of x finds.
+pub fn with_random_relu(x: &Tensor, relu: &(Tensor, Tensor)) -> Result<Tensor> {
+    let mean = x.mean_keepdim(0)?.detach();
+    let centred = x.broadcast_sub(&mean)?;
+    let scale = centred.detach().sqr()?.mean_all()?.sqrt()?.maximum(1e-12)?;
+    let features = centred.broadcast_div(&scale)?.matmul(&relu.0)?.broadcast_add(&relu.1)?.relu()?;
+    Tensor::cat(&[x, &features], D::Minus1)
+}
+
 /// The held-out R^2 of the ridge read of y (N, Q) from x (N, P), solved inside the graph on
 /// this batch: W = (X_f^T X_f + r I)^-1 X_f^T Y_f on the even rows, scored on the odd ones,
 /// 1 - |Y_s - X_s W|^2 / |Y_s|^2 (the columns of x and y standardised on the batch, each
@@ -759,6 +772,27 @@ mod tests {
         let mi = rows_gaussian_mi(&x, &y).unwrap().to_scalar::<f64>().unwrap();
         let expected: f64 = rho.iter().map(|r| -0.5 * (1.0 - r * r).ln()).sum();
         assert!((mi - expected).abs() < 0.02, "MI {mi}, expected {expected}");
+    }
+
+    #[test]
+    fn random_relu_features_let_the_rows_mi_price_a_copy_no_linear_map_reads() {
+        // y = x0^2 - x1^2 on x uniform in [-1, 1]^4 has no linear part: the Gaussian MI of x
+        // and y is about its bias, P Q / (2 N) = 0.002 nats. Beside 100 random ReLU features
+        // of x (the probe's map), it prices the copy.
+        use rand::Rng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(15);
+        let n = 4000;
+        let x: Vec<f32> = (0..n * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let y: Vec<f32> = (0..n).map(|i| x[4 * i] * x[4 * i] - x[4 * i + 1] * x[4 * i + 1]).collect();
+        let (x, y) = (Tensor::from_vec(x, (n, 4), &Device::Cpu).unwrap(), Tensor::from_vec(y, (n, 1), &Device::Cpu).unwrap());
+        let relu = super::super::probe::RandomRelu::draw(4, 100, 0);
+        let w: Vec<f32> = (0..4).flat_map(|i| relu.w.iter().map(move |row| row[i] as f32)).collect();
+        let map = (Tensor::from_vec(w, (4, 100), &Device::Cpu).unwrap(), Tensor::from_vec(relu.b.iter().map(|&v| v as f32).collect::<Vec<_>>(), 100, &Device::Cpu).unwrap());
+        let mi = |x: &Tensor| rows_gaussian_mi(x, &y).unwrap().to_scalar::<f32>().unwrap();
+        let with = with_random_relu(&x, &map).unwrap();
+        assert_eq!(with.dims(), &[n, 104]);
+        let (linear, nonlinear) = (mi(&x), mi(&with));
+        assert!(linear < 0.01 && nonlinear > 1.0, "linear {linear}, with random features {nonlinear}");
     }
 
     #[test]

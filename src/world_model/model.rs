@@ -34,7 +34,8 @@ use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::{ReadScore, WorldModelConfig, AN, AR, BLOCKS, NN, NR};
-use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, rows_gaussian_mi, shares_mi, squared_cross_correlation, Conditional, LinearRead, Target};
+use super::mi::{barber_agakov, batch_read_r2, club, club_penalty, fit_loss, rows_gaussian_mi, shares_mi, squared_cross_correlation, with_random_relu, Conditional, LinearRead, Target};
+use super::probe::RandomRelu;
 use super::rssm::{Dist, OwnInputs, Rollout, Rssm, State, REWARD_RELEVANT};
 use crate::cip::augment::partners;
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
@@ -66,6 +67,8 @@ pub struct Estimators {
     /// The last batches' inputs of nn's features and s^r's features, newest last (with
     /// `nn_read_score = "recent_mi"`): what [`Estimators::remember`] keeps.
     recent: RefCell<VecDeque<(OwnInputs, Tensor)>>,
+    /// The random ReLU map, (W, b), of `nn_read_features` (fixed, drawn from seed 0).
+    nn_read_relu: Option<(Tensor, Tensor)>,
     /// Where the estimators live, and restored rows go.
     device: Device,
 }
@@ -176,8 +179,23 @@ impl WorldModel {
             reward_given_sr: baseline("reward_given_sr", mi_r && irr > 0, sr, Target::Gaussian(1))?,
             nn_read: if self.cfg.lambda_nn_read > 0.0 && r.slot(NN).is_some() { Some(LinearRead::new(vb.pp("nn_read"), r.feature_dim(&[NN]), sr, self.cfg.nn_read_decay)?) } else { None },
             recent: RefCell::new(VecDeque::new()),
+            nn_read_relu: self.nn_read_relu(vb.device())?,
             device: vb.device().clone(),
         })
+    }
+
+    /// The fixed map of `nn_read_features` over the reward-irrelevant features that
+    /// `recent_mi` prices (nn's, and an's with `nn_read_an`), as tensors (W (D, K), b (K)).
+    fn nn_read_relu(&self, device: &Device) -> Result<Option<(Tensor, Tensor)>> {
+        let k = self.cfg.nn_read_features;
+        if k == 0 {
+            return Ok(None);
+        }
+        let d = self.rssm.feature_dim(if self.cfg.nn_read_an { &[NN, AN] } else { &[NN] });
+        let relu = RandomRelu::draw(d, k, 0);
+        let w: Vec<f32> = (0..d).flat_map(|i| relu.w.iter().map(move |row| row[i] as f32)).collect();
+        let b: Vec<f32> = relu.b.iter().map(|&v| v as f32).collect();
+        Ok(Some((Tensor::from_vec(w, (d, k), device)?, Tensor::from_vec(b, k, device)?)))
     }
 
     /// Frames (B, T, H, W, C) -> time-major network input (T * B, 3, H, W) and embeddings per step.
@@ -417,6 +435,9 @@ impl WorldModel {
                             let mut x = self.rssm.own_features_of(NN, &inputs)?.expect("nn is on");
                             if self.cfg.nn_read_an {
                                 x = Tensor::cat(&[x, self.rssm.own_features_of(AN, &inputs)?.expect("validated: an is on")], D::Minus1)?;
+                            }
+                            if let Some(relu) = &est.nn_read_relu {
+                                x = with_random_relu(&x, relu)?;
                             }
                             let mi = rows_gaussian_mi(&x, &ys)?;
                             m.insert("nn_recent_mi".into(), mi.to_scalar()?);

@@ -199,31 +199,45 @@ pub fn r2_table(features: &BTreeMap<String, Vec<Vec<f64>>>, factors: &BTreeMap<S
         .collect()
 }
 
-/// Random ReLU features of each row, ReLU(W x + b), for a read that is not linear: a ridge on
-/// enough of them approximates any smooth function of x (random-feature regression, Rahimi
-/// and Recht 2007). x is centred on the fitting rows (`is_train`) and scaled by the root of
-/// their mean column variance, one scale for all columns, as the ridge penalty is (a per-
-/// column scale would blow up columns that hardly vary in the fitting episodes). W is
-/// N(0, 1/d), b is U(-1, 1), both drawn from `seed`.
+/// Random ReLU features of each row, ReLU(W x + b) ([`RandomRelu`]), for a read that is not
+/// linear: a ridge on enough of them approximates any smooth function of x (random-feature
+/// regression, Rahimi and Recht 2007). x is centred on the fitting rows (`is_train`) and
+/// scaled by the root of their mean column variance, one scale for all columns, as the
+/// ridge penalty is (a per-column scale would blow up columns that hardly vary in the
+/// fitting episodes).
 pub fn random_relu_features(x: &[Vec<f64>], is_train: &[bool], k: usize, seed: u64) -> Vec<Vec<f64>> {
-    use rand::{Rng, SeedableRng};
-    use rand_distr::{Distribution, Normal};
     let d = x[0].len();
     let fit: Vec<&Vec<f64>> = x.iter().zip(is_train).filter(|(_, &t)| t).map(|(r, _)| r).collect();
     let n = fit.len().max(1) as f64;
     let mean: Vec<f64> = (0..d).map(|i| fit.iter().map(|r| r[i]).sum::<f64>() / n).collect();
     let var = (0..d).map(|i| fit.iter().map(|r| (r[i] - mean[i]).powi(2)).sum::<f64>() / n).sum::<f64>() / d as f64;
     let scale = var.sqrt().max(1e-12);
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let normal = Normal::new(0.0, 1.0 / (d as f64).sqrt()).expect("a positive std");
-    let w: Vec<Vec<f64>> = (0..k).map(|_| (0..d).map(|_| normal.sample(&mut rng)).collect()).collect();
-    let b: Vec<f64> = (0..k).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let relu = RandomRelu::draw(d, k, seed);
     x.iter()
         .map(|r| {
             let z: Vec<f64> = r.iter().zip(&mean).map(|(v, m)| (v - m) / scale).collect();
-            w.iter().zip(&b).map(|(wk, bk)| (wk.iter().zip(&z).map(|(a, c)| a * c).sum::<f64>() + bk).max(0.0)).collect()
+            relu.w.iter().zip(&relu.b).map(|(wk, bk)| (wk.iter().zip(&z).map(|(a, c)| a * c).sum::<f64>() + bk).max(0.0)).collect()
         })
         .collect()
+}
+
+/// The fixed random map of [`random_relu_features`] and of `world_model.nn_read_features`:
+/// k rows of W ~ N(0, 1/d) over d inputs and offsets b ~ U(-1, 1), drawn from `seed`.
+pub struct RandomRelu {
+    pub w: Vec<Vec<f64>>,
+    pub b: Vec<f64>,
+}
+
+impl RandomRelu {
+    pub fn draw(d: usize, k: usize, seed: u64) -> Self {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::{Distribution, Normal};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let normal = Normal::new(0.0, 1.0 / (d as f64).sqrt()).expect("a positive std");
+        let w = (0..k).map(|_| (0..d).map(|_| normal.sample(&mut rng)).collect()).collect();
+        let b = (0..k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        RandomRelu { w, b }
+    }
 }
 
 #[cfg(test)]
