@@ -152,10 +152,11 @@ pub struct WorldModelConfig {
     /// `nn_sr_both_sides`, the second cartpole of `cartpole_factors` left nn and s^r and
     /// settled in an, the one reward-irrelevant block nothing priced (docs/world_model.md,
     /// Session 23). an's features, like nn's, are recomputed with its own parameters. Use
-    /// more `nn_read_batches` with it, since the term then reads more columns: at 20, ar and
-    /// both linear cross terms met their targets at 20k env steps on seeds 0 and 1, while nn
-    /// read the second cartpole at only 0.54 and 0.26 and an gave up the light; at 10, ar
-    /// took the second cartpole (Session 24).
+    /// more `nn_read_batches` with it, since the term then reads more columns: at 20 (the
+    /// `wm_cartpole_factors` preset), ar and both linear cross terms met their targets at
+    /// 20k env steps on seeds 0, 1 and 2, while nn read the second cartpole at only 0.54,
+    /// 0.26 and 0.56 and an gave up the light; at 10, ar took the second cartpole (Sessions
+    /// 24 and 25).
     pub nn_read_an: bool,
     /// `nn_read_score = "recent_mi"` prices, beside the reward-irrelevant features x
     /// themselves, this many random ReLU features of them (0 by default; not in DESIGN
