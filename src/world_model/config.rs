@@ -164,7 +164,9 @@ pub struct WorldModelConfig {
     /// Gaussian MI prices only what a linear map of x shares with s^r, and under the linear
     /// term nn kept a copy of the main cartpole that the `.rf` read finds and the ridge
     /// does not (docs/world_model.md, Session 24). The term's bias on independent rows
-    /// grows with the columns, so raise `nn_read_batches` with it.
+    /// grows with the columns, so raise `nn_read_batches` with it. At 256 features and 40
+    /// batches (seed 0, to 12k) nn read the main cartpole more by both reads, not less, at
+    /// about 1.5x the preset's cost per update (Session 25).
     pub nn_read_features: usize,
     /// The `lambda_nn_sr` and `lambda_nn_read` terms push s^r too, not only nn (false by
     /// default: s^r enters them detached), so that shared content may leave ar as well as
@@ -202,7 +204,9 @@ pub struct WorldModelConfig {
     /// actions taken, and pays `beta a dynamics_scale mean max(KL(sg(q_s+d) || p_d), f)`,
     /// averaged over the distances: the dynamics term of the KL, at longer range. A body
     /// that moves less than a pixel a frame hardly changes the next frame, so a one-step
-    /// prior gains little from knowing its velocity; over several steps it gains more.
+    /// prior gains little from knowing its velocity; over several steps it gains more. On
+    /// `cartpole_factors` (6, seed 0) it put the main cartpole back into nn instead, whose
+    /// prior reads z_ar (docs/world_model.md, Session 25).
     pub overshoot: usize,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
