@@ -188,7 +188,7 @@ impl WorldModel {
     /// `recent_mi` prices (nn's, and an's with `nn_read_an`), as tensors (W (D, K), b (K)).
     fn nn_read_relu(&self, device: &Device) -> Result<Option<(Tensor, Tensor)>> {
         let k = self.cfg.nn_read_features;
-        if k == 0 {
+        if k == 0 || self.rssm.slot(NN).is_none() {
             return Ok(None);
         }
         let d = self.rssm.feature_dim(if self.cfg.nn_read_an { &[NN, AN] } else { &[NN] });
@@ -300,15 +300,14 @@ impl WorldModel {
         let distances = rolled.len() as f64;
         for (j, &blk) in self.rssm.active.iter().enumerate() {
             let w = self.cfg.kl.get(blk);
-            let mut kl = 0.0f64;
+            let mut kl = Tensor::zeros((), candle_core::DType::F32, total.device())?;
             for (d, priors) in &rolled {
                 let target = Dist::cat(&rollout.posteriors[*d..].iter().map(|q| &q[j]).collect::<Vec<_>>())?.detach();
                 let per_row = target.kl(&priors[j])?;
-                kl += per_row.mean_all()?.to_scalar::<f32>()? as f64 / distances;
-                let term = (per_row.maximum(w.free_nats)?.mean_all()? * (w.beta * self.cfg.kl_balance * w.dynamics_scale / distances))?;
-                total = (total + term)?;
+                kl = (kl + per_row.mean_all()?.detach())?;
+                total = (total + (per_row.maximum(w.free_nats)?.mean_all()? * (w.beta * self.cfg.kl_balance * w.dynamics_scale / distances))?)?;
             }
-            m.insert(format!("kl_overshoot_{}", BLOCKS[blk]), kl as f32);
+            m.insert(format!("kl_overshoot_{}", BLOCKS[blk]), (kl / distances)?.to_scalar()?);
         }
         Ok(total)
     }
