@@ -1,5 +1,9 @@
 //! `cip`: the command line of ifactor-cip (DESIGN 2).
 
+// The doc comments below are clap's help text, printed as written, so `<preset>` and
+// `B[i][j]` stay plain text rather than rustdoc markup.
+#![allow(rustdoc::invalid_html_tags, rustdoc::broken_intra_doc_links)]
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 
