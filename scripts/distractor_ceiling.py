@@ -7,12 +7,13 @@ episode (zeros and an absent-flag before the episode start), on random-action ep
 `cartpole_factors`, two ways: a ridge read of the positions themselves (a linear filter),
 and a ridge read of random ReLU features of them as well (a nonlinear one). The positions
 are exact, as the frame shows them to a small fraction of a pixel with `shading="cover"`;
-`--rounded` reads them rounded to whole pixels, as the default frame draws them. The penalty is
+`--rounded` reads them rounded to whole pixels, as the default frame draws them, and
+`--action-repeat=K` reads one frame per K physics steps, as the env option does. The penalty is
 chosen on the last fifth of the fitting episodes, and R^2 is scored on the last 30% of
 the episodes, as `cip probe` splits them. A latent block read linearly by the probe can beat
 the linear row only if its state is a nonlinear filter of the frames.
 
-    .venv/bin/python scripts/distractor_ceiling.py [--rounded] [env steps, default 40000] [frames, default 8] [features, default 2000]
+    .venv/bin/python scripts/distractor_ceiling.py [--rounded] [--action-repeat=K] [agent steps, default 40000] [frames, default 8] [features, default 2000]
 """
 
 import sys
@@ -28,6 +29,7 @@ LAMBDAS = 10.0 ** np.arange(-6, 1)
 
 
 ROUNDED = "--rounded" in sys.argv
+REPEAT = next((int(a.split("=", 1)[1]) for a in sys.argv if a.startswith("--action-repeat=")), 1)
 
 
 def drawn(state):
@@ -41,7 +43,7 @@ def drawn(state):
 
 
 def collect(steps, frames):
-    env, rng = CartpoleFactors(seed=0), np.random.default_rng(0)
+    env, rng = CartpoleFactors(seed=0, action_repeat=REPEAT), np.random.default_rng(0)
     _, info = env.reset()
     rows, ys, episodes, history, episode = [], [], [], [], 0
     for _ in range(steps):
@@ -75,14 +77,14 @@ def ridge_r2(x, y, fit, score):
 
 
 def main():
-    args = [a for a in sys.argv[1:] if a != "--rounded"]
+    args = [a for a in sys.argv[1:] if not a.startswith("--")]
     steps, frames, features = (int(a) for a in (args + ["40000", "8", "2000"][len(args):])[:3])
     x, y, episodes = collect(steps, frames)
     fit = episodes < 0.7 * episodes.max()
     rng = np.random.default_rng(1)
     xs = (x - x[fit].mean(0)) / (x[fit].std(0) + 1e-9)
     relu = np.maximum(xs @ rng.standard_normal((x.shape[1], features)) / np.sqrt(x.shape[1]) + rng.uniform(-1, 1, features), 0)
-    print(f"{steps} steps, last {frames} frames, {'rounded' if ROUNDED else 'exact'} positions; R^2 of x, x_dot, theta, theta_dot, and their mean")
+    print(f"{steps} steps at action repeat {REPEAT}, last {frames} frames, {'rounded' if ROUNDED else 'exact'} positions; R^2 of x, x_dot, theta, theta_dot, and their mean")
     for name, feats in [("linear", x), (f"{features} random ReLU features", np.hstack([relu, xs]))]:
         r = ridge_r2(feats, y, fit, ~fit)
         print(f"  {name:<28} {np.round(r, 3)}  mean {r.mean():.3f}")
