@@ -28,8 +28,12 @@ SCALE = 9.0  # the second cartpole's pixels per unit (CartpoleFactors._draw)
 LAMBDAS = 10.0 ** np.arange(-6, 1)
 
 
-ROUNDED = "--rounded" in sys.argv
-REPEAT = next((int(a.split("=", 1)[1]) for a in sys.argv if a.startswith("--action-repeat=")), 1)
+FLAGS = [a for a in sys.argv[1:] if a.startswith("--")]
+ROUNDED = "--rounded" in FLAGS
+_REPEAT = next((a.split("=", 1)[1] for a in FLAGS if a.startswith("--action-repeat=")), "1")
+if not _REPEAT.isdigit() or int(_REPEAT) < 1 or any(a != "--rounded" and not a.startswith("--action-repeat=") for a in FLAGS):
+    sys.exit(f"usage: distractor_ceiling.py [--rounded] [--action-repeat=K, K >= 1] [steps] [frames] [features]; got {' '.join(FLAGS)}")
+REPEAT = int(_REPEAT)
 
 
 def drawn(state):
