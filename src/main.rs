@@ -72,6 +72,10 @@ enum Command {
         /// Steps per episode at most.
         #[arg(long, default_value_t = 200)]
         max_steps: usize,
+        /// Also read the encoder's embedding of the current frame (row `encoder`): what a
+        /// block's posterior can take from that frame alone. Slower: the embedding is wide.
+        #[arg(long)]
+        encoder: bool,
     },
     /// DirectLiNGAM on a CSV (header row, one column per variable): the causal order and B,
     /// where B[i][j] is the effect of j on i.
@@ -258,8 +262,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { run, episodes, video, seed } => {
             ifactor_cip::train::evaluate::eval_run(&run, episodes, video.as_deref(), seed)?;
         }
-        Command::Probe { run, episodes, steps, max_steps } => {
-            ifactor_cip::train::probe_run::probe(&run, episodes, steps, max_steps)?;
+        Command::Probe { run, episodes, steps, max_steps, encoder } => {
+            ifactor_cip::train::probe_run::probe(&run, episodes, steps, max_steps, encoder)?;
         }
         Command::Causal { csv, out } => {
             let (names, cols) = ifactor_cip::cip::lingam::read_csv(&csv)?;

@@ -1,6 +1,7 @@
 //! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
 //! episodes, regress every ground-truth factor group on every block ([h, z], z alone as
-//! `<block>.z`, and random ReLU features of [h, z] as `<block>.rf`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
+//! `<block>.z`, and random ReLU features of [h, z] as `<block>.rf`; with `--encoder`, the
+//! encoder's embedding of the current frame as `encoder`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
 //! frames beside the full reconstruction and each block's; and where the decoder draws each
 //! block from ([`crate::world_model::reliance`]: `decoder_reliance` in `probe.json`,
 //! `plots/probe_reliance.png`).
@@ -77,7 +78,9 @@ fn collect(env: &mut PyEnv, episodes: usize, steps: usize, max_steps: usize, see
     Ok(eps)
 }
 
-pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Result<R2Table> {
+/// `encoder` adds the row `encoder`: the encoder's embedding of each frame, which bounds what
+/// a posterior can take from the current frame, apart from what its state carries.
+pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encoder: bool) -> Result<R2Table> {
     let cfg = run_config(run)?;
     let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
     let spec = env.spec().clone();
@@ -103,6 +106,11 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize) -> Res
                 let m: Vec<f64> = post[j].mean.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect();
                 features.entry(BLOCKS[b].to_string()).or_default().push(h.iter().map(|&v| v as f64).chain(m.iter().copied()).collect());
                 features.entry(format!("{}.z", BLOCKS[b])).or_default().push(m);
+            }
+        }
+        if encoder {
+            for e in model.embed(&obs)?.1 {
+                features.entry("encoder".to_string()).or_default().push(e.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect());
             }
         }
         for f in &ep.factors {

@@ -199,7 +199,7 @@ impl WorldModel {
     }
 
     /// Frames (B, T, H, W, C) -> time-major network input (T * B, 3, H, W) and embeddings per step.
-    fn embed(&self, obs: &Tensor) -> Result<(Tensor, Vec<Tensor>)> {
+    pub fn embed(&self, obs: &Tensor) -> Result<(Tensor, Vec<Tensor>)> {
         let (b, t) = (obs.dim(0)?, obs.dim(1)?);
         let frames = obs.transpose(0, 1)?.contiguous()?.flatten_to(1)?;
         let x = preprocess(&frames)?;
