@@ -15,7 +15,11 @@ It prints the held-out R^2 per variable (the last 30% of episodes, as `cip probe
 them), for the GRU filter and for the same net on the current frame alone. It needs torch
 and gymnasium, which `bash scripts/setup-bench.sh` puts in `.venv-bench`; then
 
-    .venv-bench/bin/python scripts/distractor_oracle.py [agent steps, default 30000] [seconds of training each, default 300]
+    .venv-bench/bin/python scripts/distractor_oracle.py [agent steps, default 30000] [seconds of training each, default 300] [window, default 0]
+
+With a window of k > 0 the net trains on random k-step pieces of episodes, each from a
+zero state, as the world model trains on windows of `train.length` steps; it is scored, as
+always, on whole held-out episodes from their start, as the probe reads the model.
 """
 
 import sys
@@ -79,9 +83,14 @@ class Filter(nn.Module):
         return self.head(self.gru(e)[0] if self.gru is not None else e)
 
 
-def crop(episode, length=48):
-    """An episode's first `length` steps: training batches pad only to that."""
-    return episode[0][:length], episode[1][:length]
+def crop(episode, rng, window):
+    """What one training row sees: the episode's first 48 steps (batches pad only to that), or
+    with `window` > 0 a random `window` steps of it, from a zero state, as the world model's
+    replay samples them (episodes shorter than the window are used whole)."""
+    if window == 0:
+        return episode[0][:48], episode[1][:48]
+    start = rng.integers(max(len(episode[1]) - window, 0) + 1)
+    return episode[0][start:start + window], episode[1][start:start + window]
 
 
 def r2(model, episodes, mean, std):
@@ -93,7 +102,7 @@ def r2(model, episodes, mean, std):
     return (1 - ((p - y) ** 2).mean(0) / y.var(0)).numpy()
 
 
-def train(recurrent, fit, test, mean, std, seconds):
+def train(recurrent, fit, test, mean, std, seconds, window):
     torch.manual_seed(0)
     rng = np.random.default_rng(0)
     model = Filter(recurrent)
@@ -101,7 +110,7 @@ def train(recurrent, fit, test, mean, std, seconds):
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     start, updates = time.time(), 0
     while time.time() - start < seconds:
-        x, y, m = batch([crop(fit[i]) for i in rng.integers(len(fit), size=16)], mean, std)
+        x, y, m = batch([crop(fit[i], rng, window) for i in rng.integers(len(fit), size=16)], mean, std)
         loss = ((((model(x) - y) ** 2).mean(-1)) * m).sum() / m.sum()
         opt.zero_grad()
         loss.backward()
@@ -111,18 +120,18 @@ def train(recurrent, fit, test, mean, std, seconds):
 
 
 def main():
-    if len(sys.argv) > 3 or not all(a.isdigit() and int(a) > 0 for a in sys.argv[1:]):
-        sys.exit(f"usage: distractor_oracle.py [agent steps] [seconds of training each], positive integers; got {' '.join(sys.argv[1:])}")
-    steps, seconds = ([int(a) for a in sys.argv[1:]] + [30000, 300][len(sys.argv) - 1:])[:2]
+    if len(sys.argv) > 4 or not all(a.isdigit() for a in sys.argv[1:]) or any(int(a) == 0 for a in sys.argv[1:3]):
+        sys.exit(f"usage: distractor_oracle.py [agent steps] [seconds of training each] [training window, 0: whole episodes], integers, the first two positive; got {' '.join(sys.argv[1:])}")
+    steps, seconds, window = ([int(a) for a in sys.argv[1:]] + [30000, 300, 0][len(sys.argv) - 1:])[:3]
     torch.set_num_threads(1)
     episodes = collect(steps)
     cut = int(0.7 * len(episodes))
     fit, test = episodes[:cut], episodes[cut:]
     states = np.concatenate([s for _, s in fit])
     mean, std = states.mean(0), states.std(0)
-    print(f"{steps} steps, {len(episodes)} episodes; held-out R^2 of x, x_dot, theta, theta_dot, and their mean")
+    print(f"{steps} steps, {len(episodes)} episodes, trained on {f'{window}-step windows' if window else 'whole episodes'}; held-out R^2 of x, x_dot, theta, theta_dot, and their mean")
     for name, recurrent in [("current frame", False), ("GRU over the episode", True)]:
-        r, updates = train(recurrent, fit, test, mean, std, seconds)
+        r, updates = train(recurrent, fit, test, mean, std, seconds, window)
         print(f"  {name:<22} {np.round(r, 3)}  mean {r.mean():.3f}  ({updates} updates in {seconds} s)", flush=True)
 
 
