@@ -111,7 +111,7 @@ fn main() -> ifactor_cip::error::Result<()> {
             Tensor::stack(&frames, 0)?.unsqueeze(0)?,
             Tensor::stack(&prev_actions, 0)?.unsqueeze(0)?,
         );
-        let (_, _, rollout) = wm.observe(&obs, &pa, &mut noise)?;
+        let (_, _, _, rollout) = wm.observe(&obs, &pa, &mut noise)?;
         let start = State::cat(&rollout.states[1..])?.detach();
         let (left, right) = (
             survival(wm, &start, 0, 10, &mut noise)?,

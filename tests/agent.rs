@@ -48,7 +48,7 @@ fn posterior(model: &WorldModel, discrete: bool, noise: &mut Noise) -> (Rollout,
     } else {
         noise.normal(&(6, 5, 2).into(), &Device::Cpu).unwrap().tanh().unwrap()
     };
-    let (_, _, rollout) = model.observe(&obs, &acts, noise).unwrap();
+    let (_, _, _, rollout) = model.observe(&obs, &acts, noise).unwrap();
     (rollout, acts)
 }
 

@@ -189,7 +189,7 @@ fn the_nn_penalties_push_s_r_only_with_both_sides() {
     let ar_gradient = |both_sides: bool| -> f32 {
         let cfg = WorldModelConfig { nn_sr_both_sides: both_sides, ..small_config() };
         let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
-        let (_, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+        let (_, _, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
         let (nn, sr) = learner.model.nn_and_sr_features(&rollout).unwrap().unwrap();
         assert_eq!((nn.dim(1).unwrap(), sr.dim(1).unwrap()), (16 + 4, 2 * (16 + 4)));
         let grads = sr.sum_all().unwrap().backward().unwrap();
@@ -206,7 +206,7 @@ fn with_own_params_the_nn_penalties_move_nn_alone() {
     let cfg = small_config();
     let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
     let model = &learner.model;
-    let (_, actions, rollout) = model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+    let (_, actions, _, rollout) = model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
     let (shared, _) = model.nn_and_sr_features(&rollout).unwrap().unwrap();
     let own = model.rssm.own_features(3, &rollout, &actions).unwrap().unwrap();
     let gap: f32 = (&own - &shared).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
@@ -242,7 +242,7 @@ fn the_decoder_swap_gives_rows_another_rows_nn_detached() {
     let b = batch(&replay, 4);
     let mut cfg = small_config();
     let learner = WorldModelLearner::new(&cfg, 2, true, 0, &Device::Cpu).unwrap();
-    let (_, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
+    let (_, _, _, rollout) = learner.model.observe(&b.obs, &b.prev_actions, &mut Noise::new(0)).unwrap();
     let features = |blocks: &[usize]| Tensor::cat(&rollout.states.iter().map(|s| learner.model.rssm.feature(s, blocks).unwrap().unwrap()).collect::<Vec<_>>(), 0).unwrap();
     let full = features(&[0, 1, 2, 3]);
     let rows = |t: &Tensor| t.to_vec2::<f32>().unwrap();

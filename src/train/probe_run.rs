@@ -78,8 +78,8 @@ fn collect(env: &mut PyEnv, episodes: usize, steps: usize, max_steps: usize, see
     Ok(eps)
 }
 
-/// `encoder` adds the row `encoder`: the encoder's embedding of each frame, which bounds what
-/// a posterior can take from the current frame, apart from what its state carries.
+/// `encoder` adds the row `encoder`: the encoder's embedding of each frame, the only way the
+/// current frame reaches a posterior (its state carries what earlier frames showed).
 pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encoder: bool) -> Result<R2Table> {
     let cfg = run_config(run)?;
     let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
@@ -97,7 +97,7 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encode
         let len = ep.factors.len();
         let obs = Tensor::from_vec(ep.frames.clone(), [1, len].iter().chain(&spec.obs_shape).copied().collect::<Vec<_>>(), &Device::Cpu)?;
         let actions = Tensor::from_vec(ep.prev_actions.clone(), (1, len, spec.action.dim()), &Device::Cpu)?;
-        let (x, _, rollout) = model.observe(&obs, &actions, &mut noise)?;
+        let (x, _, embeds, rollout) = model.observe(&obs, &actions, &mut noise)?;
         // Two feature sets per block: [h, z] (what the block's state holds) and z alone (what
         // its own stochastic part adds; h of `an` and `nn` reads every block's z, DESIGN 3.2).
         for (j, &b) in model.rssm.active.iter().enumerate() {
@@ -109,7 +109,7 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encode
             }
         }
         if encoder {
-            for e in model.embed(&obs)?.1 {
+            for e in embeds {
                 features.entry("encoder".to_string()).or_default().push(e.flatten_all()?.to_vec1::<f32>()?.iter().map(|&v| v as f64).collect());
             }
         }

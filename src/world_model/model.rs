@@ -199,7 +199,7 @@ impl WorldModel {
     }
 
     /// Frames (B, T, H, W, C) -> time-major network input (T * B, 3, H, W) and embeddings per step.
-    pub fn embed(&self, obs: &Tensor) -> Result<(Tensor, Vec<Tensor>)> {
+    fn embed(&self, obs: &Tensor) -> Result<(Tensor, Vec<Tensor>)> {
         let (b, t) = (obs.dim(0)?, obs.dim(1)?);
         let frames = obs.transpose(0, 1)?.contiguous()?.flatten_to(1)?;
         let x = preprocess(&frames)?;
@@ -245,12 +245,13 @@ impl WorldModel {
     }
 
     /// Filter frames (B, T, H, W, C) and the actions that led to them (B, T, A): the
-    /// time-major network input (T * B, 3, H, W), the actions per step, and the rollout.
-    pub fn observe(&self, obs: &Tensor, prev_actions: &Tensor, noise: &mut Noise) -> Result<(Tensor, Vec<Tensor>, Rollout)> {
+    /// time-major network input (T * B, 3, H, W), the actions and the encoder's embeddings
+    /// per step, and the rollout.
+    pub fn observe(&self, obs: &Tensor, prev_actions: &Tensor, noise: &mut Noise) -> Result<(Tensor, Vec<Tensor>, Vec<Tensor>, Rollout)> {
         let (x, embeds) = self.embed(obs)?;
         let actions = step_actions(prev_actions)?;
         let rollout = self.rssm.observe(&embeds, &actions, noise)?;
-        Ok((x, actions, rollout))
+        Ok((x, actions, embeds, rollout))
     }
 
     /// The decoder's mean frame for every state, stacked in order (T * B, 3, H, W).
@@ -318,7 +319,7 @@ impl WorldModel {
         let (b, t) = (batch.obs.dim(0)?, batch.obs.dim(1)?);
         let mut m = Metrics::new();
         let tm = |v: &Tensor| -> Result<Tensor> { v.transpose(0, 1)?.contiguous() };
-        let (x, prev_actions, rollout) = self.observe(&batch.obs, &batch.prev_actions, noise)?;
+        let (x, prev_actions, _, rollout) = self.observe(&batch.obs, &batch.prev_actions, noise)?;
         let all = [AR, NR, AN, NN];
         let full = self.stacked(&rollout.states, &all, false)?.expect("ar is always on");
         let sr = self.stacked(&rollout.states, REWARD_RELEVANT, false)?.expect("ar is always on");
