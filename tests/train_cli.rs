@@ -69,6 +69,7 @@ fn bad_input_is_a_clear_error_with_a_nonzero_exit() {
         // The preset prices recent_mi on [an, nn]; these keys need it.
         (vec!["--set", "world_model.nn_read_score=mean_r2", "--set", "world_model.nn_read_an=false", "--set", "world_model.nn_read_features=100"], "world_model.nn_read_features: prices random features only under world_model.nn_read_score = \"recent_mi\""),
         (vec!["--set", "world_model.overshoot=1"], "world_model.overshoot: 1 is the one-step KL every block already pays"),
+        (vec!["--set", "world_model.nn_overshoot=1"], "world_model.nn_overshoot: 1 is the one-step KL nn already pays"),
         (vec!["--set", "world_model.nn_read_score=mean_r2"], "world_model.nn_read_an: prices an with nn only under world_model.nn_read_score = \"recent_mi\""),
     ] {
         let out = train(&dir, &extra);

@@ -105,6 +105,11 @@ fn overshooting_adds_a_prior_term_per_block_after_the_one_step_terms() {
         assert_eq!(plain[&format!("kl_{b}")], over[&format!("kl_{b}")]);
     }
     assert!(over_grad > plain_grad && plain_grad > 0.0, "nn's prior: {plain_grad} -> {over_grad}");
+    let (own, own_grad) = loss(&WorldModelConfig { nn_overshoot: 3, ..small_config() });
+    assert!(own["kl_own_overshoot_nn"].is_finite() && own["kl_own_overshoot_nn"] > 0.0);
+    assert!(!own.contains_key("kl_overshoot_nn") && !plain.contains_key("kl_own_overshoot_nn"));
+    assert_eq!(plain["kl_nn"], own["kl_nn"]);
+    assert!(own_grad > plain_grad, "nn's prior: {plain_grad} -> {own_grad}");
 }
 
 #[test]

@@ -208,6 +208,16 @@ pub struct WorldModelConfig {
     /// `cartpole_factors` (6, seed 0) it put the main cartpole back into nn instead, whose
     /// prior reads z_ar (docs/world_model.md, Session 25).
     pub overshoot: usize,
+    /// nn's own latent overshooting, the longest distance d it prices (0: off, the default;
+    /// not in DESIGN 3.4). nn's prior alone is rolled open-loop from every posterior state,
+    /// with the other blocks' posterior z of each step read as they were, and every input
+    /// detached, so the term moves nn's transition and nothing else
+    /// ([`crate::world_model::rssm::Rssm::own_overshoot`]). nn pays
+    /// `beta a dynamics_scale mean max(KL(sg(q_s+d) || p_d), f)` averaged over d = 2..=D, as
+    /// `overshoot` does. Why: a filter of the second cartpole's motion has to predict it
+    /// several steps on, while the posterior is left as the one-step terms make it, so a
+    /// copy of s^r in it is not made cheaper (docs/world_model.md, Session 28).
+    pub nn_overshoot: usize,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
     /// Predict episode continuation (for tasks that terminate).
@@ -252,6 +262,7 @@ impl Default for WorldModelConfig {
             decoder_swap_nn: 0.0,
             closed_irrelevant: false,
             overshoot: 0,
+            nn_overshoot: 0,
             min_std: 0.1,
             continuation: false,
             cont_scale: 1.0,
@@ -311,6 +322,9 @@ impl WorldModelConfig {
         }
         if self.overshoot == 1 {
             return Err(("world_model.overshoot".into(), "1 is the one-step KL every block already pays: use 0 (off) or at least 2".into()));
+        }
+        if self.nn_overshoot == 1 {
+            return Err(("world_model.nn_overshoot".into(), "1 is the one-step KL nn already pays: use 0 (off) or at least 2".into()));
         }
         if self.nn_read_batches == 0 {
             return Err(("world_model.nn_read_batches".into(), "must be at least 1".into()));

@@ -295,21 +295,34 @@ impl WorldModel {
     fn overshooting(&self, rollout: &Rollout, prev_actions: &[Tensor], noise: &mut Noise, m: &mut Metrics) -> Result<Tensor> {
         let rolled = self.rssm.overshoot(rollout, prev_actions, self.cfg.overshoot, noise)?;
         let mut total = Tensor::zeros((), candle_core::DType::F32, prev_actions[0].device())?;
-        if rolled.is_empty() {
-            return Ok(total);
-        }
-        let distances = rolled.len() as f64;
         for (j, &blk) in self.rssm.active.iter().enumerate() {
-            let w = self.cfg.kl.get(blk);
-            let mut kl = Tensor::zeros((), candle_core::DType::F32, total.device())?;
-            for (d, priors) in &rolled {
-                let target = Dist::cat(&rollout.posteriors[*d..].iter().map(|q| &q[j]).collect::<Vec<_>>())?.detach();
-                let per_row = target.kl(&priors[j])?;
-                kl = (kl + per_row.mean_all()?.detach())?;
-                total = (total + (per_row.maximum(w.free_nats)?.mean_all()? * (w.beta * self.cfg.kl_balance * w.dynamics_scale / distances))?)?;
-            }
-            m.insert(format!("kl_overshoot_{}", BLOCKS[blk]), (kl / distances)?.to_scalar()?);
+            let priors: Vec<(usize, &Dist)> = rolled.iter().map(|(d, p)| (*d, &p[j])).collect();
+            total = (total + self.overshoot_kl(blk, &priors, rollout, &format!("kl_overshoot_{}", BLOCKS[blk]), m)?)?;
         }
+        Ok(total)
+    }
+
+    /// nn's own overshooting loss (`world_model.nn_overshoot`), logged as `kl_own_overshoot_nn`.
+    fn nn_overshooting(&self, rollout: &Rollout, prev_actions: &[Tensor], noise: &mut Noise, m: &mut Metrics) -> Result<Tensor> {
+        let rolled = self.rssm.own_overshoot(NN, rollout, prev_actions, self.cfg.nn_overshoot, noise)?;
+        self.overshoot_kl(NN, &rolled.iter().map(|(d, p)| (*d, p)).collect::<Vec<_>>(), rollout, "kl_own_overshoot_nn", m)
+    }
+
+    /// Block blk's overshooting term given its priors of steps d..T at each distance d:
+    /// `beta a dynamics_scale mean max(KL(sg(q_t) || p(z_t | s_t-d)), f)`, averaged over the
+    /// distances, and its mean KL logged as `name`.
+    fn overshoot_kl(&self, blk: usize, priors: &[(usize, &Dist)], rollout: &Rollout, name: &str, m: &mut Metrics) -> Result<Tensor> {
+        let mut total = Tensor::zeros((), candle_core::DType::F32, rollout.states[0].h[0].device())?;
+        let (Some(j), false) = (self.rssm.slot(blk), priors.is_empty()) else { return Ok(total) };
+        let (w, distances) = (self.cfg.kl.get(blk), priors.len() as f64);
+        let mut kl = total.clone();
+        for (d, prior) in priors {
+            let target = Dist::cat(&rollout.posteriors[*d..].iter().map(|q| &q[j]).collect::<Vec<_>>())?.detach();
+            let per_row = target.kl(prior)?;
+            kl = (kl + per_row.mean_all()?.detach())?;
+            total = (total + (per_row.maximum(w.free_nats)?.mean_all()? * (w.beta * self.cfg.kl_balance * w.dynamics_scale / distances))?)?;
+        }
+        m.insert(name.to_string(), (kl / distances)?.to_scalar()?);
         Ok(total)
     }
 
@@ -349,6 +362,9 @@ impl WorldModel {
         }
         if self.cfg.overshoot >= 2 {
             total = (total + self.overshooting(&rollout, &prev_actions, noise, &mut m)?)?;
+        }
+        if self.cfg.nn_overshoot >= 2 {
+            total = (total + self.nn_overshooting(&rollout, &prev_actions, noise, &mut m)?)?;
         }
 
         // Mutual-information terms over steps 1..T: s_t-1 is a real posterior there.

@@ -216,13 +216,18 @@ impl Rssm {
     pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
         let mut hs = Vec::with_capacity(self.active.len());
         let mut priors = Vec::with_capacity(self.active.len());
-        for (j, t) in self.transitions.iter().enumerate() {
+        for j in 0..self.transitions.len() {
             let h = self.deter_step(j, prev, prev_action)?;
-            let raw = t.prior_out.forward(&t.prior_hidden.forward(&h)?.elu(1.0)?)?;
-            priors.push(Dist::from_raw(&raw, self.stoch[j], self.min_std)?);
+            priors.push(self.prior_given(j, &h)?);
             hs.push(h);
         }
         Ok((hs, priors))
+    }
+
+    /// Block slot j's prior head, p(z_t | h_t).
+    fn prior_given(&self, j: usize, h: &Tensor) -> Result<Dist> {
+        let t = &self.transitions[j];
+        Dist::from_raw(&t.prior_out.forward(&t.prior_hidden.forward(h)?.elu(1.0)?)?, self.stoch[j], self.min_std)
     }
 
     /// The posterior's hidden layer, ELU(Linear([h_t of every block, e_t])).
@@ -288,6 +293,48 @@ impl Rssm {
             state = State { h, z: priors.iter().map(|p| p.sample(noise)).collect::<Result<_>>()? };
             if d >= 2 {
                 out.push((d, priors));
+            }
+        }
+        Ok(out)
+    }
+
+    /// Block b's h along a rollout, recomputed from the rollout's detached z and actions:
+    /// the rollout's own values, with a graph through b's transition alone. None if b is off.
+    pub fn own_deter_chain(&self, b: usize, rollout: &Rollout, prev_actions: &[Tensor]) -> Result<Option<Vec<Tensor>>> {
+        let Some(j) = self.slot(b) else { return Ok(None) };
+        let mut prev = self.initial(prev_actions[0].dim(0)?, prev_actions[0].device())?;
+        let mut chain = Vec::with_capacity(rollout.states.len());
+        for (state, a) in rollout.states.iter().zip(prev_actions) {
+            let h = self.deter_step(j, &prev, a)?;
+            prev = state.detach();
+            prev.h[j] = h.clone();
+            chain.push(h);
+        }
+        Ok(Some(chain))
+    }
+
+    /// Block b's own latent overshooting (`world_model.nn_overshoot`): from the state of every
+    /// step s, b's prior alone is rolled open-loop, reading its own sampled z and, for every
+    /// other block, the posterior z of the step it is at, detached (teacher forcing); b's h
+    /// starts from [`Rssm::own_deter_chain`]. So the priors move only b's transition. Returns,
+    /// for each d in 2..=distance that fits the window, d and b's priors of steps d..T given
+    /// the state of step t - d, stacked time-major ((T - d) B rows).
+    pub fn own_overshoot(&self, b: usize, rollout: &Rollout, prev_actions: &[Tensor], distance: usize, noise: &mut Noise) -> Result<Vec<(usize, Dist)>> {
+        let Some(chain) = self.own_deter_chain(b, rollout, prev_actions)? else { return Ok(Vec::new()) };
+        let (j, steps, batch) = (self.slot(b).expect("on"), rollout.states.len(), prev_actions[0].dim(0)?);
+        let last = steps.saturating_sub(1);
+        let (mut h, mut z) = (Tensor::cat(&chain[..last], 0)?, Tensor::cat(&rollout.states[..last].iter().map(|s| s.z[j].detach()).collect::<Vec<_>>(), 0)?);
+        let mut out = Vec::new();
+        for d in 1..distance.min(last) + 1 {
+            let rows = (steps - d) * batch;
+            let mut prev = State::cat(&rollout.states[d - 1..last])?.detach();
+            prev.h[j] = h.narrow(0, 0, rows)?;
+            prev.z[j] = z.narrow(0, 0, rows)?;
+            h = self.deter_step(j, &prev, &Tensor::cat(&prev_actions[d..], 0)?)?;
+            let prior = self.prior_given(j, &h)?;
+            z = prior.sample(noise)?;
+            if d >= 2 {
+                out.push((d, prior));
             }
         }
         Ok(out)
@@ -458,6 +505,33 @@ mod tests {
         }
         for b in [AR, AN] {
             assert_ne!(before[b], after[b], "prior of {} ignores the action", BLOCKS[b]);
+        }
+    }
+
+    #[test]
+    fn nn_own_overshooting_starts_from_the_rollouts_h_and_moves_only_nns_transition() {
+        let params = Params::new(0);
+        let rssm = Rssm::new(params.builder(&Device::Cpu), &WorldModelConfig::default(), 16, 3).unwrap();
+        let (steps, batch, mut noise) = (6, 2, Noise::new(1));
+        let embeds: Vec<Tensor> = (0..steps).map(|_| noise.normal(&(batch, 16).into(), &Device::Cpu).unwrap()).collect();
+        let actions: Vec<Tensor> = (0..steps).map(|_| noise.normal(&(batch, 3).into(), &Device::Cpu).unwrap()).collect();
+        let rollout = rssm.observe(&embeds, &actions, &mut noise).unwrap();
+        let j = rssm.slot(NN).unwrap();
+        let chain = rssm.own_deter_chain(NN, &rollout, &actions).unwrap().unwrap();
+        for (h, state) in chain.iter().zip(&rollout.states) {
+            assert_eq!(bits(h), bits(&state.h[j]));
+        }
+        let rolled = rssm.own_overshoot(NN, &rollout, &actions, 4, &mut Noise::new(9)).unwrap();
+        assert_eq!(rolled.iter().map(|(d, _)| *d).collect::<Vec<_>>(), vec![2, 3, 4]);
+        let mut loss = Tensor::zeros((), candle_core::DType::F32, &Device::Cpu).unwrap();
+        for (d, prior) in &rolled {
+            assert_eq!(prior.mean.dims(), &[(steps - d) * batch, rssm.stoch[j]]);
+            loss = (loss + prior.mean.sum_all().unwrap() + prior.std.sum_all().unwrap()).unwrap();
+        }
+        let grads = loss.backward().unwrap();
+        for (name, var) in params.vars() {
+            let moved = grads.get(&var).is_some_and(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+            assert_eq!(moved, name.starts_with("nn."), "{name}");
         }
     }
 
