@@ -76,6 +76,11 @@ enum Command {
         /// block's posterior can take from that frame alone. Slower: the embedding is wide.
         #[arg(long)]
         encoder: bool,
+        /// Also read each block's z over the last K steps (rows `<block>.lagK`; with
+        /// `--encoder`, `encoder.lagK` over a projection of the embedding): what a linear
+        /// filter of what the block encodes each frame can read.
+        #[arg(long, value_name = "K", default_value_t = 0)]
+        lags: usize,
     },
     /// DirectLiNGAM on a CSV (header row, one column per variable): the causal order and B,
     /// where B[i][j] is the effect of j on i.
@@ -262,8 +267,8 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval { run, episodes, video, seed } => {
             ifactor_cip::train::evaluate::eval_run(&run, episodes, video.as_deref(), seed)?;
         }
-        Command::Probe { run, episodes, steps, max_steps, encoder } => {
-            ifactor_cip::train::probe_run::probe(&run, episodes, steps, max_steps, encoder)?;
+        Command::Probe { run, episodes, steps, max_steps, encoder, lags } => {
+            ifactor_cip::train::probe_run::probe(&run, episodes, steps, max_steps, encoder, lags)?;
         }
         Command::Causal { csv, out } => {
             let (names, cols) = ifactor_cip::cip::lingam::read_csv(&csv)?;

@@ -47,10 +47,10 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     assert!(std::fs::read_dir(&dir).unwrap().any(|e| e.unwrap().file_name().to_string_lossy().starts_with("events.out.tfevents")));
     // The probe collects with the run's env options: probe a run without injected faults.
     assert!(train(&dir, &[]).status.success());
-    let probe = cip(&["probe", "--run", dir.to_str().unwrap(), "--episodes", "6", "--steps", "0", "--encoder"]);
+    let probe = cip(&["probe", "--run", dir.to_str().unwrap(), "--episodes", "6", "--steps", "0", "--encoder", "--lags", "3"]);
     assert!(probe.status.success(), "{}", String::from_utf8_lossy(&probe.stderr));
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("probe.json")).unwrap()).unwrap();
-    assert!(["ar", "ar.z", "ar.rf", "nn.rf", "encoder"].iter().all(|b| report["r2"][b]["cartpole"].is_number()) && dir.join("plots/probe.png").exists(), "{report}");
+    assert!(["ar", "ar.z", "ar.rf", "nn.rf", "nn.lag3", "encoder", "encoder.proj", "encoder.lag3"].iter().all(|b| report["r2"][b]["cartpole"].is_number()) && dir.join("plots/probe.png").exists(), "{report}");
     assert_eq!(report["r2_per_variable"]["ar"]["cartpole"].as_array().map(Vec::len), Some(4), "x, x_dot, theta, theta_dot");
     let reliance = &report["decoder_reliance"]["ar"];
     assert!(reliance["total"].as_f64().is_some_and(|t| t.is_finite() && t >= 0.0) && reliance["rows"].as_array().map(Vec::len) == Some(64), "{reliance}");

@@ -1,7 +1,8 @@
 //! `cip probe --run DIR` (DESIGN 3.6): collect posterior latents on fresh random-action
 //! episodes, regress every ground-truth factor group on every block ([h, z], z alone as
 //! `<block>.z`, and random ReLU features of [h, z] as `<block>.rf`; with `--encoder`, the
-//! encoder's embedding of the current frame as `encoder`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
+//! encoder's embedding of the current frame as `encoder`; with `--lags K`, linear filters
+//! over the last K steps as `<block>.lagK` and `encoder.lagK`), and write the held-out R^2 table (text, `probe.json`, `plots/probe.png`) and `plots/probe_recon.png`: real
 //! frames beside the full reconstruction and each block's; and where the decoder draws each
 //! block from ([`crate::world_model::reliance`]: `decoder_reliance` in `probe.json`,
 //! `plots/probe_reliance.png`).
@@ -23,7 +24,7 @@ use crate::train::noise::Noise;
 use crate::train::plots;
 use crate::world_model::config::BLOCKS;
 use crate::world_model::learner::WorldModelLearner;
-use crate::world_model::probe::{r2_table, random_relu_features, R2Table};
+use crate::world_model::probe::{lagged, r2_table, random_projection, random_relu_features, R2Table};
 use crate::world_model::reliance::decoder_reliance;
 use crate::world_model::rssm::State;
 
@@ -79,8 +80,11 @@ fn collect(env: &mut PyEnv, episodes: usize, steps: usize, max_steps: usize, see
 }
 
 /// `encoder` adds the row `encoder`: the encoder's embedding of each frame, the only way the
-/// current frame reaches a posterior (its state carries what earlier frames showed).
-pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encoder: bool) -> Result<R2Table> {
+/// current frame reaches a posterior (its state carries what earlier frames showed). `lags`
+/// above 1 adds linear filters over that many steps: `<block>.lagK` of each block's z, and
+/// with `encoder`, `encoder.lagK` of a 256-column random projection of the embedding
+/// (`encoder.proj` is that projection alone).
+pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encoder: bool, lags: usize) -> Result<R2Table> {
     let cfg = run_config(run)?;
     let mut env = PyEnv::new(&cfg.env.task, &cfg.env_options()?)?;
     let spec = env.spec().clone();
@@ -143,6 +147,20 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encode
         let rf = random_relu_features(&features[BLOCKS[b]], &is_train, RANDOM_FEATURES, j as u64);
         features.insert(format!("{}.rf", BLOCKS[b]), rf);
     }
+    // With `lags`, rows that are linear filters over the last `lags` steps: of each block's
+    // z (`<block>.lagK`) and, with `encoder`, of a projection of the embedding
+    // (`encoder.proj`, and `encoder.lagK` over the steps).
+    if lags > 1 {
+        for &b in &model.rssm.active {
+            let rows = lagged(&features[&format!("{}.z", BLOCKS[b])], &episode, lags);
+            features.insert(format!("{}.lag{lags}", BLOCKS[b]), rows);
+        }
+        if let Some(embeds) = features.get("encoder") {
+            let proj = random_projection(embeds, PROJECTED_EMBEDDING, 0);
+            features.insert(format!("encoder.lag{lags}"), lagged(&proj, &episode, lags));
+            features.insert("encoder.proj".to_string(), proj);
+        }
+    }
     let table = r2_table(&features, &factors, &episode, &is_train);
     print_table(&table);
     let plots_dir = run.join("plots");
@@ -165,6 +183,9 @@ pub fn probe(run: &Path, episodes: usize, steps: usize, max_steps: usize, encode
 
 /// Random ReLU features per block for the `.rf` rows.
 const RANDOM_FEATURES: usize = 400;
+
+/// Columns of the embedding's random projection that the `encoder.lagK` row stacks.
+const PROJECTED_EMBEDDING: usize = 256;
 
 /// Frames the decoder-reliance maps average over (from the first episodes).
 const RELIANCE_ROWS: usize = 512;

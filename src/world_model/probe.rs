@@ -221,6 +221,28 @@ pub fn random_relu_features(x: &[Vec<f64>], is_train: &[bool], k: usize, seed: u
         .collect()
 }
 
+/// Each row followed by the rows of the `lags - 1` steps before it in its episode
+/// (`episode[i]` is row i's episode; before an episode's first row, that row is repeated):
+/// the input of a read that is a linear filter over the last `lags` steps.
+pub fn lagged(x: &[Vec<f64>], episode: &[usize], lags: usize) -> Vec<Vec<f64>> {
+    let mut start = 0;
+    (0..x.len())
+        .map(|i| {
+            if i == 0 || episode[i] != episode[i - 1] {
+                start = i;
+            }
+            (0..lags).flat_map(|l| x[i.saturating_sub(l).max(start)].iter().copied()).collect()
+        })
+        .collect()
+}
+
+/// Each row through a fixed random linear map to `k` columns, W ~ N(0, 1/d), drawn from
+/// `seed`: a narrower input whose ridge reads about what the full row's does.
+pub fn random_projection(x: &[Vec<f64>], k: usize, seed: u64) -> Vec<Vec<f64>> {
+    let map = RandomRelu::draw(x[0].len(), k, seed);
+    x.iter().map(|r| map.w.iter().map(|wk| wk.iter().zip(r).map(|(a, c)| a * c).sum()).collect()).collect()
+}
+
 /// The fixed random map of [`random_relu_features`] and of `world_model.nn_read_features`:
 /// k rows of W ~ N(0, 1/d) over d inputs and offsets b ~ U(-1, 1), drawn from `seed`.
 pub struct RandomRelu {
@@ -281,6 +303,22 @@ mod tests {
         let (narrow, wide) = (t["narrow"]["y"].mean, t["wide"]["y"].mean);
         assert!(narrow > 0.85, "{t:?}");
         assert!(wide > narrow - 0.05, "{t:?}");
+    }
+
+    /// y_t = x_t - x_t-1 on white noise x (0 at an episode's first step): x_t alone reads
+    /// half of it, x over the last two steps all of it, and no row reads another episode.
+    #[test]
+    fn lagged_rows_read_a_difference_that_one_step_does_not() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let (episode, train) = episodes();
+        let x: Vec<Vec<f64>> = (0..1200).map(|_| vec![StandardNormal.sample(&mut rng)]).collect();
+        let y: Vec<Vec<f64>> = (0..1200).map(|i| vec![if i % 20 == 0 { 0.0 } else { x[i][0] - x[i - 1][0] }]).collect();
+        let two = lagged(&x, &episode, 2);
+        assert_eq!(two[20], vec![x[20][0], x[20][0]]);
+        assert_eq!(two[21], vec![x[21][0], x[20][0]]);
+        let t = r2_table(&[("x".to_string(), x), ("x.lag2".to_string(), two)].into(), &[("y".to_string(), y)].into(), &episode, &train);
+        assert!((t["x"]["y"].mean - 0.5).abs() < 0.1, "{t:?}");
+        assert!(t["x.lag2"]["y"].mean > 0.999, "{t:?}");
     }
 
     /// y = x0^2 - x1^2 has no linear part on a symmetric x, so the ridge reads it at about 0,
