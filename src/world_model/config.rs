@@ -216,7 +216,9 @@ pub struct WorldModelConfig {
     /// `beta a dynamics_scale mean max(KL(sg(q_s+d) || p_d), f)` averaged over d = 2..=D, as
     /// `overshoot` does. Why: a filter of the second cartpole's motion has to predict it
     /// several steps on, while the posterior is left as the one-step terms make it, so a
-    /// copy of s^r in it is not made cheaper (docs/world_model.md, Session 28).
+    /// copy of s^r in it is not made cheaper. On `cartpole_factors` (6, seeds 0 and 2) the
+    /// second cartpole formed sooner but in ar too (0.46-0.59), and nn's velocities did not
+    /// improve (docs/world_model.md, Session 28).
     pub nn_overshoot: usize,
     /// Minimum std of every Gaussian latent: std = softplus(.) + min_std.
     pub min_std: f64,
