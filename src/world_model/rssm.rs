@@ -323,11 +323,14 @@ impl Rssm {
         let Some(chain) = self.own_deter_chain(b, rollout, prev_actions)? else { return Ok(Vec::new()) };
         let (j, steps, batch) = (self.slot(b).expect("on"), rollout.states.len(), prev_actions[0].dim(0)?);
         let last = steps.saturating_sub(1);
-        let (mut h, mut z) = (Tensor::cat(&chain[..last], 0)?, Tensor::cat(&rollout.states[..last].iter().map(|s| s.z[j].detach()).collect::<Vec<_>>(), 0)?);
+        // The states of steps 0..T-1, stacked once: step s + d - 1's rows for every start s.
+        let states = State::cat(&rollout.states[..last])?.detach();
+        let (mut h, mut z) = (Tensor::cat(&chain[..last], 0)?, states.z[j].clone());
         let mut out = Vec::new();
         for d in 1..distance.min(last) + 1 {
             let rows = (steps - d) * batch;
-            let mut prev = State::cat(&rollout.states[d - 1..last])?.detach();
+            let at = |v: &[Tensor]| v.iter().map(|t| t.narrow(0, (d - 1) * batch, rows)).collect::<Result<Vec<_>>>();
+            let mut prev = State { h: at(&states.h)?, z: at(&states.z)? };
             prev.h[j] = h.narrow(0, 0, rows)?;
             prev.z[j] = z.narrow(0, 0, rows)?;
             h = self.deter_step(j, &prev, &Tensor::cat(&prev_actions[d..], 0)?)?;
