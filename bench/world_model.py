@@ -91,8 +91,8 @@ def update(wm, est, opt, est_opt, obs, actions, rewards, vis_frames):
     x = obs.transpose(0, 1).reshape(t * b, 64, 64, 3).permute(0, 3, 1, 2).float() / 255.0 - 0.5
     embed = wm.enc(x).view(t, b, -1)
     acts = actions.transpose(0, 1)
-    h = {k: torch.zeros(b, d) for k, (d, _) in BLOCKS.items()}
-    z = {k: torch.zeros(b, s) for k, (_, s) in BLOCKS.items()}
+    h = {k: torch.zeros(b, d, device=embed.device) for k, (d, _) in BLOCKS.items()}
+    z = {k: torch.zeros(b, s, device=embed.device) for k, (_, s) in BLOCKS.items()}
     hs, zs, kls = [], [], []
     for i in range(t):
         priors = {}
@@ -129,7 +129,7 @@ def update(wm, est, opt, est_opt, obs, actions, rewards, vis_frames):
     a_prev = acts[1:].reshape((t - 1) * b, -1)
     r_t = r[b:].unsqueeze(1)
     sr_t = sr[b:].detach()
-    perm = torch.randperm((t - 1) * b)
+    perm = torch.randperm((t - 1) * b, device=actions.device)
     est_loss = 0.0
     terms = [("action_ctrl", ["ar", "an"], prev_full, a_prev, True), ("action_unctrl", ["nr", "nn"], prev_full, a_prev, False),
              ("reward_rel", ["ar", "nr"], None, r_t, True), ("reward_irr", ["an", "nn"], sr_t, r_t, False)]
@@ -160,20 +160,31 @@ def main() -> None:
     p.add_argument("--threads", type=int, required=True)
     p.add_argument("--action-dim", type=int, default=6)
     p.add_argument("--vis-frames", type=int, default=64)
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     args = p.parse_args()
+    device = torch.device(args.device)
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    wm, est = WorldModel(args.action_dim), Estimators(args.action_dim)
+    wm, est = WorldModel(args.action_dim).to(device), Estimators(args.action_dim).to(device)
     opt = torch.optim.Adam(wm.parameters(), lr=6e-4, eps=1e-7)
     est_opt = torch.optim.Adam(est.parameters(), lr=3e-4, eps=1e-7)
     g = torch.Generator().manual_seed(0)
     obs = torch.randint(0, 256, (args.batch, args.length, 64, 64, 3), dtype=torch.uint8, generator=g)
     actions = torch.rand(args.batch, args.length, args.action_dim, generator=g) * 2 - 1
     rewards = torch.rand(args.batch, args.length, generator=g)
-    update(wm, est, opt, est_opt, obs, actions, rewards, args.vis_frames)
+    actions, rewards = actions.to(device), rewards.to(device)
+
+    def step():
+        # As a training loop does: the uint8 batch goes to the device each update.
+        update(wm, est, opt, est_opt, obs.to(device), actions, rewards, args.vis_frames)
+
+    step()
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    sync()
     start = time.perf_counter()
     for _ in range(args.steps):
-        update(wm, est, opt, est_opt, obs, actions, rewards, args.vis_frames)
+        step()
+    sync()
     ms = (time.perf_counter() - start) / args.steps * 1e3
     print(json.dumps({"ms_per_step": ms, "threads": torch.get_num_threads(), "torch": torch.__version__}))
 

@@ -2,7 +2,7 @@
 //! Prioritization, on candle.
 //!
 //! The modules form a one-way graph, from the building blocks up (docs/design.md, "Layout"):
-//! `error`, `linalg`, `keys` -> `nn` (layers, parameters, Adam, noise, distributions) ->
+//! `error`, `device`, `linalg`, `keys` -> `nn` (layers, parameters, Adam, noise, distributions) ->
 //! `env` (the bridge to Python), `encoder` -> `world_model` -> `cip` -> `agent` -> `config`
 //! -> `train` (run loops, replay, checkpoints, logs) -> `probe` (analysis of a trained model)
 //! and `sweep` (grids of runs, here or on SLURM) -> `report` (a sweep's results with
@@ -16,6 +16,7 @@ pub mod agent;
 pub mod alloc;
 pub mod cip;
 pub mod config;
+pub mod device;
 pub mod encoder;
 pub mod env;
 pub mod error;

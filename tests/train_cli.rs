@@ -117,6 +117,11 @@ fn bad_input_is_a_clear_error_with_a_nonzero_exit() {
         (vec!["--set", "env.options.backgrond=video"], "unknown option 'backgrond'; did you mean 'background'?"),
         (vec!["--set", "world_model.lambda_nn_sr=1"], "world_model.lambda_nn_sr: unknown key"),
         (vec!["--set", "world_model.kl.ar.beta=-1.0"], "world_model.kl.ar: beta and free_nats must be >= 0"),
+        (vec!["--set", "train.device=gpu"], r#"train.device: expected "cpu", "cuda" or "cuda:N", got "gpu""#),
+        (
+            vec!["--set", "train.device=cuda:1"],
+            if cfg!(feature = "cuda") { "train.device: cuda:1 is not usable" } else { "needs the `cuda` feature" },
+        ),
     ] {
         let out = train(&dir, &extra);
         let stderr = String::from_utf8_lossy(&out.stderr);

@@ -31,16 +31,17 @@ impl OnlineFilter {
         sample: bool,
         noise: &mut Noise,
     ) -> Result<&State> {
-        let device = frames.device();
+        let device = self.prev_action.device().clone();
+        let frames = frames.to_device(&device)?;
         let keep: Vec<f32> = first.iter().map(|&f| if f { 0.0 } else { 1.0 }).collect();
-        let keep = Tensor::from_vec(keep, (first.len(), 1), device)?;
+        let keep = Tensor::from_vec(keep, (first.len(), 1), &device)?;
         let reset = |t: &Tensor| t.broadcast_mul(&keep);
         let prev = State {
             h: self.state.h.iter().map(reset).collect::<Result<_>>()?,
             z: self.state.z.iter().map(reset).collect::<Result<_>>()?,
         };
         let action = reset(&self.prev_action)?;
-        let embed = wm.encoder.forward(&preprocess(frames)?)?;
+        let embed = wm.encoder.forward(&preprocess(&frames)?)?;
         let (h, _) = wm.rssm.prior(&prev, &action)?;
         let posts = wm.rssm.posterior(&h, &embed)?;
         let z =
@@ -64,7 +65,7 @@ impl OnlineFilter {
     pub fn load(&mut self, t: &std::collections::HashMap<String, Tensor>) -> crate::Result<()> {
         let get = |k: &str, like: &Tensor| -> crate::Result<Tensor> {
             match t.get(k) {
-                Some(v) if v.shape() == like.shape() => Ok(v.clone()),
+                Some(v) if v.shape() == like.shape() => Ok(v.to_device(like.device())?),
                 _ => Err(crate::Error::Msg(format!(
                     "checkpoint: the filter state has no {k} of shape {:?}",
                     like.dims()
@@ -90,8 +91,10 @@ impl OnlineFilter {
         Ok(())
     }
 
-    /// The actions just sent to the envs, which lead to the next frames.
-    pub fn record_action(&mut self, action: &Tensor) {
-        self.prev_action = action.detach();
+    /// The actions just sent to the envs, which lead to the next frames (random ones come
+    /// from the host).
+    pub fn record_action(&mut self, action: &Tensor) -> Result<()> {
+        self.prev_action = action.to_device(self.prev_action.device())?.detach();
+        Ok(())
     }
 }

@@ -391,7 +391,13 @@ impl Sac {
     }
 
     /// Actions for states (n, S): sampled (`explore`) or the mode tanh(mean).
+    /// Where the networks run.
+    pub fn device(&self) -> &Device {
+        self.log_alpha.device()
+    }
+
     pub fn act(&self, s: &Tensor, explore: Option<&mut Noise>) -> Result<Tensor> {
+        let s = &s.to_device(self.device())?;
         Ok(match explore {
             Some(noise) => self.actor.sample(s, noise)?.action.detach(),
             None => self.actor.mode(s)?,

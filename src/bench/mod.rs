@@ -17,6 +17,7 @@ use std::time::Instant;
 use clap::Subcommand;
 use serde_json::Value;
 
+use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::env::venv;
 use ifactor_cip::error::{Error, Result};
 
@@ -62,6 +63,9 @@ pub enum BenchCommand {
         /// Also run the PyTorch mirror (bench/world_model.py; see scripts/setup-bench.sh).
         #[arg(long)]
         peer: bool,
+        /// cpu, cuda or cuda:N (both sides run there).
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
         #[arg(long, default_value_t = 2)]
         steps: usize,
         #[arg(long, default_value_t = 1)]
@@ -145,9 +149,9 @@ pub fn run(what: BenchCommand) -> Result<String> {
             let sizes = sizes.iter().map(|s| parse_size(s).map(|(b, t)| (s.clone(), b * t))).collect::<Result<_>>()?;
             encdec::EncDecBench { sizes, steps, rounds, peer, builtin }.run()?.to_string()
         }
-        BenchCommand::WorldModel { peer, steps, rounds, sizes } => {
+        BenchCommand::WorldModel { peer, device, steps, rounds, sizes } => {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
-            world_model::run(&sizes, steps, rounds, peer)?.to_string()
+            world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
         }
         BenchCommand::Lingam { peer, n, p } => lingam::run(n, &p, peer)?.to_string(),
         BenchCommand::Sac { peer, state, action, hidden, batch, steps, rounds } => {

@@ -1,6 +1,7 @@
 //! `cip bench world-model`: one full world-model update (every loss, backward, clipping,
 //! Adam for the model and the estimators) with the default config, ours against the
-//! PyTorch mirror `bench/world_model.py`, same shapes and threads, in one run.
+//! PyTorch mirror `bench/world_model.py`, same shapes, threads and device, in one run. As
+//! in training, each update moves its uint8 batch from the host to the device.
 
 use std::time::Instant;
 
@@ -9,6 +10,7 @@ use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
 use super::peer_ms;
+use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::error::Result;
 use ifactor_cip::nn::noise::Noise;
 use ifactor_cip::world_model::batch::Batch;
@@ -17,6 +19,7 @@ use ifactor_cip::world_model::learner::WorldModelLearner;
 
 const ACTION_DIM: usize = 6;
 
+/// A batch in host memory, as the replay holds it.
 fn synthetic(batch: usize, length: usize) -> Result<Batch> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let d = Device::Cpu;
@@ -32,20 +35,34 @@ fn synthetic(batch: usize, length: usize) -> Result<Batch> {
     })
 }
 
-pub fn ours_ms(batch: usize, length: usize, steps: usize) -> Result<f64> {
+pub fn ours_ms(batch: usize, length: usize, steps: usize, device: &Device) -> Result<f64> {
     let cfg = WorldModelConfig::default();
-    let mut learner = WorldModelLearner::new(&cfg, ACTION_DIM, false, 0, &Device::Cpu)?;
-    let data = synthetic(batch, length)?;
+    let mut learner = WorldModelLearner::new(&cfg, ACTION_DIM, false, 0, device)?;
+    let host = synthetic(batch, length)?;
     let mut noise = Noise::new(0);
-    learner.step(&data, &mut noise)?;
+    let mut step = || -> Result<()> {
+        let data = Batch {
+            obs: host.obs.to_device(device)?,
+            prev_actions: host.prev_actions.to_device(device)?,
+            rewards: host.rewards.to_device(device)?,
+            cont: host.cont.to_device(device)?,
+            first: host.first.to_device(device)?,
+        };
+        learner.step(&data, &mut noise)?;
+        Ok(())
+    };
+    step()?;
+    device.synchronize()?;
     let start = Instant::now();
     for _ in 0..steps {
-        learner.step(&data, &mut noise)?;
+        step()?;
     }
+    device.synchronize()?;
     Ok(start.elapsed().as_secs_f64() * 1e3 / steps as f64)
 }
 
-pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool) -> Result<Value> {
+pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool, device: DeviceSpec) -> Result<Value> {
+    let (spec, device) = (device, device.open()?);
     let threads = rayon::current_num_threads();
     let mut rows = Vec::new();
     println!("{:<8} {:>12} {:>12} {:>8}", "batch", "ours ms", "torch ms", "ratio");
@@ -59,11 +76,13 @@ pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool) ->
             &steps.to_string(),
             "--threads",
             &threads.to_string(),
+            "--device",
+            &spec.to_string(),
         ]
         .map(String::from);
         let (mut ours, mut torch) = (f64::MAX, None::<f64>);
         for _ in 0..rounds.max(1) {
-            ours = ours.min(ours_ms(b, t, steps)?);
+            ours = ours.min(ours_ms(b, t, steps, &device)?);
             if peer {
                 let ms = peer_ms("bench/world_model.py", &args)?;
                 torch = Some(torch.map_or(ms, |best| best.min(ms)));
@@ -74,5 +93,7 @@ pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool) ->
         println!("{:<8} {ours:>12.1} {:>12} {:>8}", format!("{b}x{t}"), fmt(torch, 1), fmt(ratio, 3));
         rows.push(json!({"size": format!("{b}x{t}"), "ours_ms": ours, "torch_ms": torch, "ratio": ratio}));
     }
-    Ok(json!({"bench": "world-model", "threads": threads, "steps": steps, "rounds": rounds, "sizes": rows}))
+    Ok(
+        json!({"bench": "world-model", "device": spec.to_string(), "threads": threads, "steps": steps, "rounds": rounds, "sizes": rows}),
+    )
 }

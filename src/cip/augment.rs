@@ -6,7 +6,7 @@
 //! reward-relevant blocks never read them (the transition table of `world_model::rssm`), so imagined rewards are unchanged
 //! while the policy's inputs vary.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Result, Tensor};
 use rand::seq::SliceRandom;
 use rand::Rng;
 
@@ -37,7 +37,7 @@ pub fn partners(n: usize, ratio: f64, rng: &mut impl Rng) -> Vec<u32> {
 
 /// `state` with the (h, z) of `blocks` taken from row `partner[i]` for every row i.
 pub fn swap_blocks(rssm: &Rssm, state: &State, partner: &[u32], blocks: &[Block]) -> Result<State> {
-    let idx = Tensor::new(partner, &Device::Cpu)?.to_device(state.h[0].device())?;
+    let idx = Tensor::new(partner, state.h[0].device())?;
     let mut out = state.clone();
     for &b in blocks {
         if let Some(j) = rssm.slot(b) {

@@ -8,7 +8,7 @@
 //!   between paired transitions for counterfactual augmentation. A fit in which no state
 //!   dimension reaches the reward swaps nothing (it would replace whole states).
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 
 use super::augment::partners;
 use super::config::CausalConfig;
@@ -128,9 +128,9 @@ pub fn swap_dims(s: &Tensor, s_next: &Tensor, partner: &[u32], dims: &[usize]) -
             }
         }
     }
-    let mask = Tensor::from_vec(mask, (rows, width), &Device::Cpu)?.to_device(s.device())?;
+    let mask = Tensor::from_vec(mask, (rows, width), s.device())?;
     let keep = (mask.ones_like()? - &mask)?;
-    let idx = Tensor::new(partner, &Device::Cpu)?.to_device(s.device())?;
+    let idx = Tensor::new(partner, s.device())?;
     let mix = |x: &Tensor| -> Result<Tensor> { Ok(((x * &keep)? + (x.index_select(&idx, 0)? * &mask)?)?) };
     Ok((mix(s)?, mix(s_next)?))
 }
@@ -195,7 +195,7 @@ mod tests {
 
     #[test]
     fn a_swap_changes_only_the_uncontrollable_dimensions_of_s_and_s_next() {
-        let s = Tensor::new(&[[1f32, 2.0, 3.0], [4.0, 5.0, 6.0]], &Device::Cpu).unwrap();
+        let s = Tensor::new(&[[1f32, 2.0, 3.0], [4.0, 5.0, 6.0]], &candle_core::Device::Cpu).unwrap();
         let s1 = (&s + 10.0).unwrap();
         let (a, b) = swap_dims(&s, &s1, &[1, 1], &[0, 2]).unwrap();
         assert_eq!(a.to_vec2::<f32>().unwrap(), vec![vec![4.0, 2.0, 6.0], vec![4.0, 5.0, 6.0]]);

@@ -22,6 +22,7 @@ use toml::{Table, Value};
 use crate::agent::actor_critic::PixelAgent;
 use crate::agent::config::{ActorCriticConfig, SacConfig};
 use crate::cip::config::{CausalConfig, CipConfig, EmpowermentEstimate, InverseObjective};
+use crate::device::DeviceSpec;
 use crate::env::{EnvOptions, OptionValue};
 use crate::error::{Error, Result};
 use crate::world_model::config::{Block, WorldModelConfig};
@@ -72,6 +73,8 @@ documented! {
         pub checkpoint_every: usize,
         /// Checkpoints kept, the newest; the replay is kept beside the latest only.
         pub keep_checkpoints: usize,
+        /// Where the networks run: `cpu`, `cuda` (the first GPU) or `cuda:N`.
+        pub device: DeviceSpec,
     }
 }
 
@@ -89,6 +92,7 @@ impl Default for TrainConfig {
             log_every: 1000,
             checkpoint_every: 50_000,
             keep_checkpoints: 3,
+            device: DeviceSpec::Cpu,
         }
     }
 }
@@ -246,6 +250,10 @@ impl Config {
         merge(&mut full, table.clone());
         let cfg: Config = Value::Table(full).try_into().map_err(|e: toml::de::Error| {
             let message = e.message().to_string();
+            // A value type that checks itself names its key ("train.device: ...").
+            if let Some((key, rest)) = message.split_once(": ").filter(|(k, _)| docs::key_doc(k).is_some()) {
+                return Error::config(key, rest);
+            }
             // serde names a bad enum value but not its key: find the user's key that holds it.
             let bad = message.strip_prefix("unknown variant `").and_then(|m| m.split('`').next());
             Error::config(bad.and_then(|v| key_holding(&table, "", v)).unwrap_or_else(|| "config".into()), message)

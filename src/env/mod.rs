@@ -180,6 +180,16 @@ pub fn random_action(space: &ActionSpace, rng: &mut impl rand::Rng) -> Vec<f32> 
     }
 }
 
+/// The actions of `n` env copies, rows of `dim`, as the bridge reads them: on the host.
+pub fn host_actions(rows: Vec<f32>, n: usize, dim: usize) -> Result<Tensor> {
+    Ok(Tensor::from_vec(rows, (n, dim), &candle_core::Device::Cpu)?)
+}
+
+/// A uniformly random action for each of `n` env copies (see [`random_action`]).
+pub fn random_actions(space: &ActionSpace, n: usize, rng: &mut impl rand::Rng) -> Result<Tensor> {
+    host_actions((0..n).flat_map(|_| random_action(space, rng)).collect(), n, space.dim())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -13,14 +13,14 @@ pub mod reliance;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use image::RgbImage;
 use rand::SeedableRng;
 use serde_json::json;
 
 use crate::config::Config;
 use crate::env::python::PyEnv;
-use crate::env::{random_action, Env, EnvSpec};
+use crate::env::{host_actions, random_action, Env, EnvSpec};
 use crate::error::{Error, Result};
 use crate::nn::noise::Noise;
 use crate::probe::regression::{lagged, r2_table, random_projection, random_relu_features, R2Table};
@@ -34,7 +34,7 @@ use crate::world_model::rssm::State;
 
 /// The world model of a run, with the weights of its latest checkpoint.
 pub fn load_world_model(run: &Path, cfg: &Config, action_dim: usize, discrete: bool) -> Result<WorldModelLearner> {
-    let learner = WorldModelLearner::new(&cfg.world_model, action_dim, discrete, cfg.seed, &Device::Cpu)?;
+    let learner = WorldModelLearner::new(&cfg.world_model, action_dim, discrete, cfg.seed, &cfg.train.device.open()?)?;
     let dir = checkpoint::latest(run)?;
     crate::nn::store::restore(&learner.params, &checkpoint::read(&dir, "world_model")?, &dir)?;
     Ok(learner)
@@ -58,7 +58,7 @@ fn collect(env: &mut PyEnv, episodes: usize, steps: usize, max_steps: usize, see
             Episode { frames: obs.flatten_all()?.to_vec1::<u8>()?, prev_actions: vec![0.0; a_dim], factors: vec![f] };
         for _ in 0..max_steps {
             let a = random_action(&env.spec().action, &mut rng);
-            let step = env.step(&Tensor::new(a.as_slice(), &Device::Cpu)?)?;
+            let step = env.step(&host_actions(a.clone(), 1, a_dim)?.squeeze(0)?)?;
             ep.frames.extend(step.obs.flatten_all()?.to_vec1::<u8>()?);
             ep.prev_actions.extend(&a);
             let done = step.done();
@@ -135,8 +135,8 @@ impl Read {
     ) -> Result<()> {
         let len = ep.factors.len();
         let shape: Vec<usize> = [1, len].iter().chain(&spec.obs_shape).copied().collect();
-        let obs = Tensor::from_vec(ep.frames.clone(), shape, &Device::Cpu)?;
-        let actions = Tensor::from_vec(ep.prev_actions.clone(), (1, len, spec.action.dim()), &Device::Cpu)?;
+        let obs = Tensor::from_vec(ep.frames.clone(), shape, model.device())?;
+        let actions = Tensor::from_vec(ep.prev_actions.clone(), (1, len, spec.action.dim()), model.device())?;
         let Observed { frames, embeds, rollout, .. } = model.observe(&obs, &actions, noise)?;
         // Two feature sets per block: [h, z] (what the block's state holds) and z alone (what
         // its own stochastic part adds; the h of an and nn reads every block's z).
@@ -206,7 +206,7 @@ fn recon_rows(
 ) -> Result<(Vec<Vec<RgbImage>>, Labels)> {
     let pick: Vec<u32> = (0..8).map(|i| (i * (len - 1) / 7) as u32).collect();
     let labels = Labels { rows: model.panel_names(), cols: pick.iter().map(|t| format!("t = {t}")).collect() };
-    let idx = Tensor::new(pick.as_slice(), &Device::Cpu)?;
+    let idx = Tensor::new(pick.as_slice(), frames.device())?;
     let mut rows = vec![
         plots::to_images(&frames.index_select(&idx, 0)?)?,
         plots::to_images(&model.reconstruct(states)?.index_select(&idx, 0)?)?,
@@ -268,7 +268,7 @@ const RELIANCE_ROWS: usize = 512;
 fn reliance_maps(model: &WorldModel, states: &[State], plots_dir: &Path) -> Result<serde_json::Value> {
     let state = State::cat(states)?;
     let n = state.h[0].dim(0)? as u32;
-    let partner = Tensor::new((0..n).map(|i| (i + n / 2) % n).collect::<Vec<u32>>().as_slice(), &Device::Cpu)?;
+    let partner = Tensor::new((0..n).map(|i| (i + n / 2) % n).collect::<Vec<u32>>().as_slice(), model.device())?;
     let maps = decoder_reliance(model, &state, &partner)?;
     let largest = maps
         .iter()

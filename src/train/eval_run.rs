@@ -2,8 +2,6 @@
 
 use std::path::Path;
 
-use candle_core::Device;
-
 use super::checkpoint;
 use super::evaluate::{evaluate, Evaluation, Policy};
 use super::pixel_run::PixelLearner;
@@ -47,7 +45,7 @@ pub fn eval_run(run: &Path, episodes: usize, video: Option<&Path>, seed: u64) ->
         println!("{}: {}: {}", dir.display(), spec.task, e.summary());
         return Ok(e);
     }
-    let learner = PixelLearner::new(&cfg, &spec, cfg.seed, &Device::Cpu)?;
+    let learner = PixelLearner::new(&cfg, &spec, cfg.seed, &cfg.train.device.open()?)?;
     let dir = checkpoint::latest(run)?;
     learner.restore_weights(&dir)?;
     let ac = learner.ac.as_ref().expect("a pixel agent has an actor");

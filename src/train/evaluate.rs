@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use image::RgbImage;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::agent::actor_critic::ActorCritic;
 use crate::agent::online::OnlineFilter;
 use crate::env::python::PyVecEnv;
-use crate::env::{random_action, VecEnv};
+use crate::env::{random_actions, VecEnv};
 use crate::error::Result;
 use crate::nn::noise::Noise;
 use crate::train::plots::{self, Labels};
@@ -84,7 +84,6 @@ impl Evaluation {
 pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64, record: bool) -> Result<Evaluation> {
     let n = env.num_envs();
     let spec = env.spec().clone();
-    let device = Device::Cpu;
     let (mut obs, _) = env.reset(Some(seed))?;
     let mut quota: Vec<usize> = (0..n).map(|i| episodes / n + usize::from(i < episodes % n)).collect();
     let mut running = vec![0f64; n];
@@ -95,7 +94,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut noise = Noise::new(seed);
     let mut filter = match policy {
-        Policy::Agent { wm, .. } => Some(OnlineFilter::new(wm, n, &device)?),
+        Policy::Agent { wm, .. } => Some(OnlineFilter::new(wm, n, wm.device())?),
         Policy::Random | Policy::Sac(_) => None,
     };
     while quota.iter().any(|&q| q > 0) {
@@ -110,7 +109,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
                     });
                 }
                 let a = ac.act(&wm.rssm, state, None)?;
-                f.record_action(&a);
+                f.record_action(&a)?;
                 a
             }
             (Policy::Sac(sac), _) => spec.action.from_unit(&sac.act(&obs, None)?)?,
@@ -118,8 +117,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
                 if let Some(rec) = recording.as_mut().filter(|r| !r.done) {
                     rec.frames.push(obs.get(0)?);
                 }
-                let rows: Vec<f32> = (0..n).flat_map(|_| random_action(&spec.action, &mut rng)).collect();
-                Tensor::from_vec(rows, (n, spec.action.dim()), &device)?
+                random_actions(&spec.action, n, &mut rng)?
             }
         };
         let out = env.step(&actions)?;

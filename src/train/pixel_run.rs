@@ -16,7 +16,7 @@ use crate::agent::actor_critic::ActorCritic;
 use crate::agent::online::OnlineFilter;
 use crate::config::Config;
 use crate::env::python::PyVecEnv;
-use crate::env::{random_action, EnvSpec, VecEnv};
+use crate::env::{random_actions, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::nn::noise::{rng_from_state, rng_state, Noise};
 use crate::nn::store::{restore, weights};
@@ -209,6 +209,8 @@ pub struct PixelRun<'a> {
     replay_rng: ChaCha8Rng,
     noise: Noise,
     act_noise: Noise,
+    /// Where the networks run (`train.device`).
+    device: Device,
     counters: Counters,
     start: Instant,
 }
@@ -225,7 +227,7 @@ impl<'a> PixelRun<'a> {
                 format!("{} has state observations; the pixel agents and the world model need pixels", spec.task),
             ));
         }
-        let (n, device) = (cfg.env.num_envs, Device::Cpu);
+        let (n, device) = (cfg.env.num_envs, cfg.train.device.open()?);
         let mut learner = PixelLearner::new(cfg, &spec, seeds.init, &device)?;
         let eval_env = match learner.ac {
             Some(_) => Some(PyVecEnv::new(&cfg.env.task, cfg.eval.episodes.min(n), &cfg.env_options()?)?),
@@ -251,6 +253,7 @@ impl<'a> PixelRun<'a> {
             act_noise: Noise { rng: act_noise },
             counters,
             seeds,
+            device,
             start: Instant::now(),
         })
     }
@@ -291,16 +294,16 @@ impl<'a> PixelRun<'a> {
         let n = self.cfg.env.num_envs;
         let prefill = self.collector.env_steps < self.cfg.train.prefill as u64;
         let (Some(ac), Some(f)) = (self.learner.ac.as_ref(), self.filter.as_mut()) else {
-            return random_actions(spec, n, &mut self.action_rng);
+            return random_actions(&spec.action, n, &mut self.action_rng);
         };
         let wm = &self.learner.wm.model;
         let state = f.observe(wm, &self.collector.obs, &self.collector.first, true, &mut self.act_noise)?;
         let a = if prefill {
-            random_actions(spec, n, &mut self.action_rng)?
+            random_actions(&spec.action, n, &mut self.action_rng)?
         } else {
             ac.act(&wm.rssm, state, Some((self.cfg.actor_critic.explore, &mut self.act_noise)))?
         };
-        f.record_action(&a);
+        f.record_action(&a)?;
         Ok(a)
     }
 
@@ -318,7 +321,7 @@ impl<'a> PixelRun<'a> {
         // Counted in `updates`, and it yields to a stop request: a run stopped part-way
         // checkpoints and, resumed, pretrains the rest.
         while self.counters.updates < t.pretrain as u64 && !signals::stop_requested() {
-            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
+            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &self.device)?;
             self.learner.wm.step(&batch, &mut self.noise)?;
             self.counters.updates += 1;
         }
@@ -334,7 +337,7 @@ impl<'a> PixelRun<'a> {
         let (t, mut row) = (&self.cfg.train, Row::new());
         let started = Instant::now();
         for _ in 0..t.updates {
-            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &Device::Cpu)?;
+            let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &self.device)?;
             let (metrics, rollout) = self.learner.wm.step(&batch, &mut self.noise)?;
             accumulate(&mut row, metrics, t.updates);
             if let Some(ac) = self.learner.ac.as_mut() {
@@ -465,11 +468,6 @@ impl<'a> PixelRun<'a> {
 /// `cip train`: a new run in `run`, or (`resume`) the continuation of the one there.
 pub fn train(cfg: &Config, run: &mut RunDir, resume: bool) -> Result<()> {
     PixelRun::new(cfg, run, resume)?.run(run)
-}
-
-fn random_actions(spec: &EnvSpec, n: usize, rng: &mut ChaCha8Rng) -> Result<Tensor> {
-    let rows: Vec<f32> = (0..n).flat_map(|_| random_action(&spec.action, rng)).collect();
-    Ok(Tensor::from_vec(rows, (n, spec.action.dim()), &Device::Cpu)?)
 }
 
 /// The progress bar of a run (drawn on stderr when it is a terminal, hidden otherwise).

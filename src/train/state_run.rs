@@ -23,7 +23,7 @@ use crate::cip::causal::{counterfactual_rows, CausalStructure};
 use crate::cip::config::AugmentInto;
 use crate::config::{Agent, Config};
 use crate::env::python::PyVecEnv;
-use crate::env::{ActionSpace, EnvSpec, VecEnv};
+use crate::env::{host_actions, ActionSpace, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
 use crate::nn::noise::{rng_from_state, rng_state, Noise};
 use crate::nn::store::restore;
@@ -76,7 +76,7 @@ fn new_agent(cfg: &Config, spec: &EnvSpec) -> Result<Sac> {
         s_dim,
         a_dim,
         Seeds::new(cfg.seed).init,
-        &Device::Cpu,
+        &cfg.train.device.open()?,
     )
 }
 
@@ -185,7 +185,7 @@ impl<'a> StateRun<'a> {
         use rand::Rng;
         let (n, a_dim) = (self.cfg.env.num_envs, self.spec.action.dim());
         let rows: Vec<f32> = (0..n * a_dim).map(|_| self.action_rng.random_range(-1.0f32..=1.0)).collect();
-        Ok(Tensor::from_vec(rows, (n, a_dim), &Device::Cpu)?)
+        host_actions(rows, n, a_dim)
     }
 
     /// One step of every copy: its transitions into the replay and the causal buffer.
@@ -258,7 +258,7 @@ impl<'a> StateRun<'a> {
         while self.env_steps >= self.due.update && self.replay.len() >= t.batch {
             self.due.update += t.update_every as u64;
             for _ in 0..t.updates {
-                let batch = self.replay.sample(t.batch, &mut self.replay_rng, &Device::Cpu)?;
+                let batch = self.replay.sample(t.batch, &mut self.replay_rng, self.sac.device())?;
                 for (k, v) in self.sac.update(&batch, &self.causal, &mut self.noise)? {
                     *self.sums.entry(k).or_default() += v as f64;
                 }

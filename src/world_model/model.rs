@@ -92,6 +92,8 @@ pub struct WorldModel {
     /// One decoder per active block, on that block's detached [h, z].
     pub vis: Vec<PixelDecoder>,
     pub discrete: bool,
+    /// Where its weights are.
+    device: candle_core::Device,
 }
 
 impl WorldModel {
@@ -113,7 +115,13 @@ impl WorldModel {
                 .map(|&b| PixelDecoder::new(vb.pp(format!("vis_{}", b.name())), rssm.feature_dim(&[b]), &cfg.pixels))
                 .collect::<Result<_>>()?,
         };
-        Ok(WorldModel { cfg: cfg.clone(), encoder, rssm, decoder, reward, cont, vis, discrete })
+        let device = vb.device().clone();
+        Ok(WorldModel { cfg: cfg.clone(), encoder, rssm, decoder, reward, cont, vis, discrete, device })
+    }
+
+    /// Where the model's weights are, and its inputs must go.
+    pub fn device(&self) -> &candle_core::Device {
+        &self.device
     }
 
     /// The estimators, built under their own VarBuilder (they have their own optimiser).
