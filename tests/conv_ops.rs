@@ -149,3 +149,32 @@ fn fused_bias_and_relu_match_candle_composite() {
         );
     }
 }
+
+#[test]
+fn the_gathered_ops_off_the_cpu_path_match_the_fast_ones_forward_and_gradients() {
+    use ifactor_cip::encoder::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    // (transpose, batch, c_in, side, c_out, k, stride, pad): the encoder's and decoder's
+    // layers, and padded and odd ones.
+    for (transpose, b, ci, side, co, k, s, p) in [
+        (false, 2, 3, 64, 8, 4, 2, 0),
+        (false, 3, 8, 14, 16, 4, 2, 0),
+        (false, 3, 5, 9, 6, 3, 1, 1),
+        (true, 2, 16, 1, 8, 5, 2, 0),
+        (true, 2, 8, 13, 3, 6, 2, 0),
+        (true, 2, 3, 5, 2, 4, 2, 1),
+    ] {
+        let x = Var::from_tensor(&random(&[b, ci, side, side], &mut rng)).unwrap();
+        let w_shape = if transpose { [ci, co, k, k] } else { [co, ci, k, k] };
+        let w = Var::from_tensor(&random(&w_shape, &mut rng)).unwrap();
+        let bias = Var::from_tensor(&random(&[co], &mut rng)).unwrap();
+        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Activation::Relu, backend };
+        compare(
+            &format!("gathered transpose={transpose} {b}x{ci}x{side} k{k} s{s} p{p}"),
+            &[&x, &w, &bias],
+            &conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Gather)).unwrap(),
+            &conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Fast)).unwrap(),
+            &mut rng,
+        );
+    }
+}

@@ -17,8 +17,13 @@
 //!
 //! where `down(big) = Wm . im2col(big)`, `up(small) = col2im(Wm^T . small)` and
 //! `weight_grad = sum_b small_b . im2col(big_b)^T`. The input gradient is skipped when the
-//! input tracks no gradient (raw pixels). On other devices or dtypes the layers fall back
-//! to candle's own ops.
+//! input tracks no gradient (raw pixels).
+//!
+//! Off the CPU (a GPU) the same two ops are built from device-generic tensor ops, with
+//! candle's autograd ([`gathered`]): im2col is an `index_select` of the spatial positions
+//! and col2im an `index_add` of the columns, each around one batched matmul. candle's own
+//! conv_transpose2d, which is also its conv2d's input gradient, is a naive kernel on CUDA;
+//! this path never runs through it.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
 use gemm::{gemm, Parallelism};
@@ -587,12 +592,16 @@ impl CustomOp3 for ConvOp {
     }
 }
 
-/// Which implementation a layer runs: ours (on CPU f32; elsewhere candle's) or candle's.
+/// Which implementation a layer runs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum ConvBackend {
+    /// The fastest for the device: the custom op on CPU f32, [`ConvBackend::Gather`] elsewhere.
     #[default]
     Fast,
+    /// im2col / col2im by index_select / index_add and a matmul, on any device.
+    Gather,
+    /// candle's conv2d and conv_transpose2d.
     Candle,
 }
 
@@ -609,30 +618,30 @@ pub struct ConvSpec {
 /// y = act(conv(x, weight) + bias) for conv2d (weight (C_out, C_in, kh, kw)) or
 /// conv_transpose2d (weight (C_in, C_out, kh, kw)); x is (B, C_in, H, W).
 pub fn conv_layer(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, spec: ConvSpec) -> Result<Tensor> {
-    let fast = spec.backend == ConvBackend::Fast
-        && x.device().is_cpu()
-        && x.dtype() == DType::F32
-        && weight.dtype() == DType::F32;
-    if !fast {
-        let y = if spec.transpose {
-            x.conv_transpose2d(weight, spec.pad, 0, spec.stride, 1)?
-        } else {
-            x.conv2d(weight, spec.pad, spec.stride, 1, 1)?
-        };
-        let y = match bias {
-            Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
-            None => y,
-        };
-        return match spec.act {
-            Activation::Relu => y.relu(),
-            Activation::None => Ok(y),
-        };
-    }
+    let custom = x.device().is_cpu() && x.dtype() == DType::F32 && weight.dtype() == DType::F32;
     let g = if spec.transpose {
         Geometry::conv_transpose(x.dims(), weight.dims(), spec.stride, spec.pad)?
     } else {
         Geometry::conv(x.dims(), weight.dims(), spec.stride, spec.pad)?
     };
+    let y = match (spec.backend, custom) {
+        (ConvBackend::Fast, true) => return custom_op(x, weight, bias, g, spec),
+        (ConvBackend::Fast | ConvBackend::Gather, _) => gathered(x, weight, &g, spec.transpose)?,
+        (ConvBackend::Candle, _) if spec.transpose => x.conv_transpose2d(weight, spec.pad, 0, spec.stride, 1)?,
+        (ConvBackend::Candle, _) => x.conv2d(weight, spec.pad, spec.stride, 1, 1)?,
+    };
+    let y = match bias {
+        Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
+        None => y,
+    };
+    match spec.act {
+        Activation::Relu => y.relu(),
+        Activation::None => Ok(y),
+    }
+}
+
+/// The fused CPU op: bias and activation inside the forward, the backward by groups.
+fn custom_op(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, g: Geometry, spec: ConvSpec) -> Result<Tensor> {
     let channels = if spec.transpose { g.c_big } else { g.c_small };
     let zeros;
     let bias = match bias {
@@ -647,6 +656,35 @@ pub fn conv_layer(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, spec: Conv
         &bias.contiguous()?,
         ConvOp { g, transpose: spec.transpose, act: spec.act },
     )
+}
+
+/// conv2d (big -> small) or conv_transpose2d (small -> big) from device-generic ops: the
+/// spatial positions each kernel tap reads, gathered by one `index_select` into columns
+/// (C_big kh kw, OH OW), times `Wm` in one batched matmul; the transpose multiplies by Wm^T
+/// and sums the columns back into place with one `index_add`. candle's autograd gives the
+/// backward (an `index_add` for the gather, an `index_select` for the scatter).
+pub fn gathered(x: &Tensor, weight: &Tensor, g: &Geometry, transpose: bool) -> Result<Tensor> {
+    let (hp, wp) = (g.h + 2 * g.pad, g.w + 2 * g.pad);
+    let taps = (g.kh * g.kw * g.small_len()) as u32;
+    let idx: Vec<u32> = (0..taps)
+        .map(|t| {
+            let (tap, pos) = (t as usize / g.small_len(), t as usize % g.small_len());
+            let (i, j, oy, ox) = (tap / g.kw, tap % g.kw, pos / g.ow, pos % g.ow);
+            ((oy * g.stride + i) * wp + ox * g.stride + j) as u32
+        })
+        .collect();
+    let idx = Tensor::from_vec(idx, taps as usize, x.device())?;
+    let wm = weight.reshape((g.c_small, g.col_rows()))?;
+    if !transpose {
+        let big = x.pad_with_zeros(2, g.pad, g.pad)?.pad_with_zeros(3, g.pad, g.pad)?;
+        let cols = big.reshape((g.batch, g.c_big, hp * wp))?.index_select(&idx, 2)?;
+        let y = wm.broadcast_matmul(&cols.reshape((g.batch, g.col_rows(), g.small_len()))?)?;
+        return y.reshape((g.batch, g.c_small, g.oh, g.ow));
+    }
+    let cols = wm.t()?.broadcast_matmul(&x.reshape((g.batch, g.c_small, g.small_len()))?)?;
+    let cols = cols.reshape((g.batch, g.c_big, taps as usize))?;
+    let big = Tensor::zeros((g.batch, g.c_big, hp * wp), cols.dtype(), x.device())?.index_add(&idx, &cols, 2)?;
+    big.reshape((g.batch, g.c_big, hp, wp))?.narrow(2, g.pad, g.h)?.narrow(3, g.pad, g.w)
 }
 
 fn plain(stride: usize, pad: usize, transpose: bool) -> ConvSpec {

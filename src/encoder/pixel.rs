@@ -68,8 +68,9 @@ documented! {
         pub encoder_kernels: Vec<usize>,
         /// Kernel sizes of the decoder's four stride-2 transposed convs.
         pub decoder_kernels: Vec<usize>,
-        /// The conv implementation: `fast` (im2col + GEMM, this crate's) or `candle` (candle's
-        /// own ops, far slower on a CPU; kept for checking).
+        /// The conv implementation: `fast` (this crate's im2col + GEMM op on a CPU, `gather`
+        /// elsewhere), `gather` (index_select / index_add around a matmul, any device) or
+        /// `candle` (candle's own ops, far slower; kept for checking).
         pub conv_backend: ConvBackend,
     }
 }
