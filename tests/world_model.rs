@@ -70,6 +70,7 @@ fn every_parameter_gets_a_finite_nonzero_gradient() {
     let replay = dataset(0);
     let Losses { model: total, estimators: est, metrics, .. } =
         learner.model.loss(&batch(&replay, 1), &learner.estimators, &mut Noise::new(0)).unwrap();
+    let metrics = metrics.read().unwrap();
     for key in [
         "recon",
         "reward",
@@ -108,7 +109,7 @@ fn losses_fall_on_a_fixed_dataset() {
     for i in 0..150 {
         last = learner.step(&batch(&replay, 100 + i), &mut noise).unwrap().0;
     }
-    let last = learner.model.loss(&fixed, &learner.estimators, &mut noise).map(|l| l.metrics).unwrap_or(last);
+    let last = learner.model.loss(&fixed, &learner.estimators, &mut noise).map(|l| l.metrics.read().unwrap()).unwrap_or(last);
     for key in ["recon", "reward", "total"] {
         assert!(last[key] < 0.8 * first[key], "{key}: {} -> {}", first[key], last[key]);
     }

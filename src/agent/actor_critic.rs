@@ -36,6 +36,7 @@ use crate::nn::dist::Target;
 use crate::nn::noise::Noise;
 use crate::nn::optim::{clipped_step, Adam, AdamConfig};
 use crate::nn::params::Params;
+use crate::nn::scalars::Scalars;
 use crate::world_model::config::{Block, REWARD_RELEVANT};
 use crate::world_model::model::{step_actions, WorldModel};
 use crate::world_model::rssm::{Rollout, Rssm, State};
@@ -184,12 +185,13 @@ impl ActorCritic {
             rewards: Vec::new(),
             cont: Vec::new(),
         };
+        let step = rssm.transition()?;
         for _ in 0..horizon {
             let state = out.states.last().expect("start state");
             let feature = self.feature(rssm, state)?;
             let sample = self.actor.sample(&if through { feature.clone() } else { feature.detach() }, noise)?;
             let action = if through { sample.action.clone() } else { sample.action.detach() };
-            let next = rssm.imagine(state, &action, noise)?;
+            let next = step.imagine(state, &action, noise)?;
             let sr = rssm.feature_sr(&next)?;
             out.rewards.push(wm.reward.forward(&sr)?.squeeze(1)?);
             out.cont.push(match &wm.cont {
@@ -296,18 +298,18 @@ impl ActorCritic {
     }
 
     /// The imagined rewards, r_t + alpha E_t with the CIP layer's empowerment (Eq. 9).
-    fn rewards(&self, rssm: &Rssm, traj: &Imagined, m: &mut BTreeMap<String, f32>) -> Result<Vec<Tensor>> {
-        m.insert("imag_reward".into(), mean_of(&traj.rewards)?.to_scalar()?);
+    fn rewards(&self, rssm: &Rssm, traj: &Imagined, m: &mut Scalars) -> Result<Vec<Tensor>> {
+        m.push("imag_reward", &mean_of(&traj.rewards)?);
         let (Some(emp), Some(cip)) = (self.empowerment(rssm, traj)?, &self.cip) else {
             return Ok(traj.rewards.clone());
         };
-        m.insert("empowerment".into(), mean_of(&emp)?.to_scalar()?);
+        m.push("empowerment", &mean_of(&emp)?);
         traj.rewards.iter().zip(&emp).map(|(r, e)| Ok(empowered_reward(r, e, cip.alpha)?)).collect()
     }
 
     /// The actor's and the value's losses over an imagined rollout (steps weighted by the
     /// chance that the episode still runs), with the metrics that describe them.
-    fn losses(&self, traj: &Imagined, rewards: &[Tensor], m: &mut BTreeMap<String, f32>) -> Result<(Tensor, Tensor)> {
+    fn losses(&self, traj: &Imagined, rewards: &[Tensor], m: &mut Scalars) -> Result<(Tensor, Tensor)> {
         let (h, n) = (traj.samples.len(), traj.states[0].h[0].dim(0)?);
         // The value and its target over every imagined state in one pass each: (H + 1) x N.
         let features = Tensor::cat(&traj.features, 0)?;
@@ -338,8 +340,8 @@ impl ActorCritic {
             (score * &w)?.mean_all()?.neg()?
         };
         let value_loss = (((predicted - ret.detach())?.sqr()? * &w)?.mean_all()? * 0.5)?;
-        m.insert("imag_return".into(), returns[0].mean_all()?.to_scalar()?);
-        m.insert("actor_entropy".into(), entropy.mean_all()?.to_scalar()?);
+        m.push("imag_return", &returns[0].mean_all()?);
+        m.push("actor_entropy", &entropy.mean_all()?);
         Ok((actor_loss, value_loss))
     }
 
@@ -355,16 +357,16 @@ impl ActorCritic {
     ) -> Result<BTreeMap<String, f32>> {
         let rssm = &wm.rssm;
         let prev_actions = step_actions(prev_actions)?;
-        let mut m = BTreeMap::new();
+        let mut logged = Scalars::new();
         let (start, partner) = self.start_states(rssm, posterior, noise)?;
         let traj = self.imagine(wm, &start, self.cfg.horizon, noise)?;
-        let rewards = self.rewards(rssm, &traj, &mut m)?;
-        let (actor_loss, value_loss) = self.losses(&traj, &rewards, &mut m)?;
+        let rewards = self.rewards(rssm, &traj, &mut logged)?;
+        let (actor_loss, value_loss) = self.losses(&traj, &rewards, &mut logged)?;
         let inverse_data = self.inverse_data(rssm, posterior, &prev_actions, partner.as_deref())?;
-        let (a, v) = (actor_loss.to_scalar::<f32>()?, value_loss.to_scalar::<f32>()?);
-        m.insert("actor_loss".into(), a);
-        m.insert("value_loss".into(), v);
-        if !a.is_finite() || !v.is_finite() {
+        logged.push("actor_loss", &actor_loss);
+        logged.push("value_loss", &value_loss);
+        let mut m = logged.read()?;
+        if !m["actor_loss"].is_finite() || !m["value_loss"].is_finite() {
             m.insert("actor_skipped".into(), 1.0);
             return Ok(m);
         }

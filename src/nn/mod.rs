@@ -7,6 +7,7 @@ pub mod dist;
 pub mod noise;
 pub mod optim;
 pub mod params;
+pub mod scalars;
 pub mod store;
 
 use candle_core::{Module, Result, Tensor, D};
@@ -104,6 +105,18 @@ impl GruCell {
             hidden_n: candle_nn::linear(hidden, hidden, vb.pp("hidden_n"))?,
             hidden,
         })
+    }
+
+    /// A cell from its three layers: `gates` (2 hidden, input + hidden), `input_n` (hidden,
+    /// input) and `hidden_n` (hidden, hidden).
+    pub fn from_layers(gates: Linear, input_n: Linear, hidden_n: Linear) -> Self {
+        let hidden = hidden_n.weight().dim(0).expect("a weight matrix");
+        GruCell { gates, input_n, hidden_n, hidden }
+    }
+
+    /// The layers `gates`, `input_n`, `hidden_n` (see [`GruCell::from_layers`]).
+    pub fn layers(&self) -> [&Linear; 3] {
+        [&self.gates, &self.input_n, &self.hidden_n]
     }
 
     pub fn hidden_size(&self) -> usize {

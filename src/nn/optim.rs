@@ -229,12 +229,16 @@ pub fn clip_grad_norm<'a>(
     max_norm: f64,
 ) -> Result<f64> {
     let vars: Vec<&Var> = vars.into_iter().collect();
-    let mut total = 0f64;
-    for var in &vars {
-        if let Some(g) = grads.get(var) {
-            total += g.sqr()?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
-        }
-    }
+    // Each gradient's sum of squares, read in one transfer and summed in f64 in order.
+    let squares: Vec<Tensor> = vars
+        .iter()
+        .filter_map(|v| grads.get(v))
+        .map(|g| g.sqr()?.sum_all()?.reshape(1))
+        .collect::<candle_core::Result<_>>()?;
+    let total: f64 = match squares.is_empty() {
+        true => 0.0,
+        false => Tensor::cat(&squares, 0)?.to_dtype(DType::F64)?.to_vec1::<f64>()?.iter().sum(),
+    };
     let norm = total.sqrt();
     if norm > max_norm {
         let scale = max_norm / (norm + 1e-6);

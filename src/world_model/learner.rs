@@ -43,13 +43,15 @@ impl WorldModelLearner {
     /// A non-finite loss or gradient skips the update (`skipped` = 1 in the metrics); after
     /// [`MAX_NON_FINITE`] in a row the run stops with an error naming the terms.
     pub fn step(&mut self, batch: &Batch, noise: &mut Noise) -> Result<(Metrics, Rollout)> {
-        let Losses { model: total, estimators: estimator_loss, mut metrics, rollout } =
+        let Losses { model: total, estimators: estimator_loss, metrics, rollout } =
             self.model.loss(batch, &self.estimators, noise)?;
         let mut grads = total.backward()?;
+        let mut metrics = metrics.read()?;
         let vars: Vec<_> = self.opt.vars().cloned().collect();
         let norm = clip_grad_norm(&mut grads, &vars, self.model.cfg.grad_clip)?;
         metrics.insert("grad_norm".into(), norm as f32);
-        let est_value = estimator_loss.to_scalar::<f32>()?;
+        // The estimators' loss is the logged fit (absent, and zero, for one-step windows).
+        let est_value = metrics.get("estimator_fit").copied().unwrap_or(0.0);
         if !metrics["total"].is_finite() || !norm.is_finite() || !est_value.is_finite() {
             self.non_finite += 1;
             if self.non_finite >= MAX_NON_FINITE {

@@ -21,6 +21,7 @@ use super::rssm::{Dist, Rollout, Rssm, State};
 use crate::encoder::pixel::{preprocess, reconstruction_loss, PixelDecoder, PixelEncoder};
 use crate::nn::dist::{Conditional, Target};
 use crate::nn::noise::Noise;
+use crate::nn::scalars::Scalars;
 use crate::nn::{Act, Mlp};
 use crate::world_model::batch::Batch;
 
@@ -47,7 +48,8 @@ pub struct Losses {
     pub model: Tensor,
     /// The MI estimators' maximum-likelihood fit.
     pub estimators: Tensor,
-    pub metrics: Metrics,
+    /// Every term, read to the host in one transfer by the update.
+    pub metrics: Scalars,
     pub rollout: Rollout,
 }
 
@@ -215,7 +217,7 @@ impl WorldModel {
 
     /// The model loss and the estimators' fitting loss for one batch, every term logged.
     pub fn loss(&self, batch: &Batch, est: &Estimators, noise: &mut Noise) -> Result<Losses> {
-        let mut m = Metrics::new();
+        let mut m = Scalars::new();
         let seen = self.observe(&batch.obs, &batch.prev_actions, noise)?;
         let (full, sr) = (self.stacked_all(&seen.rollout.states)?, self.stacked_sr(&seen.rollout.states)?);
         let rewards = time_major(&batch.rewards)?;
@@ -231,7 +233,7 @@ impl WorldModel {
         let (mi, estimators) = self.mi_terms(est, &window, noise, &mut m)?;
         terms.extend(mi);
         let mut total = terms.into_iter().reduce(|a, b| (a + b).expect("terms of one shape")).expect("recon");
-        m.insert("total".into(), total.to_scalar()?);
+        m.push("total", &total);
         for vis in self.visualisation_terms(&seen, &mut m)? {
             total = (total + vis)?;
         }
@@ -240,40 +242,40 @@ impl WorldModel {
 
     /// The sum of squared errors of the decoder's frames: -log p(o_t | s_t) of a
     /// unit-variance Gaussian, up to a constant.
-    fn reconstruction_term(&self, full: &Tensor, frames: &Tensor, m: &mut Metrics) -> Result<Tensor> {
+    fn reconstruction_term(&self, full: &Tensor, frames: &Tensor, m: &mut Scalars) -> Result<Tensor> {
         let recon = reconstruction_loss(&self.decoder.forward(full)?, frames)?;
-        m.insert("recon".into(), recon.to_scalar()?);
+        m.push("recon", &recon);
         Ok(recon)
     }
 
     /// -log p(r_t | s^r_t) of a unit-variance Gaussian, over the steps that follow an action
     /// (a window's first step after a reset has no reward of its own).
-    fn reward_term(&self, sr: &Tensor, rewards: &Tensor, first: &Tensor, m: &mut Metrics) -> Result<Tensor> {
+    fn reward_term(&self, sr: &Tensor, rewards: &Tensor, first: &Tensor, m: &mut Scalars) -> Result<Tensor> {
         let not_first = (first.neg()? + 1.0)?;
         let nll = ((self.reward.forward(sr)?.squeeze(1)? - rewards)?.sqr()? * 0.5)?;
         let reward = ((nll * &not_first)?.sum_all()? / not_first.sum_all()?.maximum(1.0)?)?;
-        m.insert("reward".into(), reward.to_scalar()?);
+        m.push("reward", &reward);
         Ok(reward)
     }
 
     /// `cont_scale` times the Bernoulli cross-entropy of continuation given s^r.
-    fn continuation_term(&self, head: &Mlp, sr: &Tensor, target: &Tensor, m: &mut Metrics) -> Result<Tensor> {
+    fn continuation_term(&self, head: &Mlp, sr: &Tensor, target: &Tensor, m: &mut Scalars) -> Result<Tensor> {
         let logits = head.forward(sr)?.squeeze(1)?;
         // Binary cross-entropy with logits: softplus(l) - y l.
         let bce = (crate::nn::softplus(&logits)? - (target * &logits)?)?.mean_all()?;
-        m.insert("cont".into(), bce.to_scalar()?);
+        m.push("cont", &bce);
         bce * self.cfg.cont_scale
     }
 
     /// beta_b max(KL(q_b || p_b), free_b) for each active block, balanced (DreamerV2 Eq. 2).
-    fn kl_terms(&self, rollout: &Rollout, m: &mut Metrics) -> Result<Vec<Tensor>> {
+    fn kl_terms(&self, rollout: &Rollout, m: &mut Scalars) -> Result<Vec<Tensor>> {
         let mut terms = Vec::with_capacity(self.rssm.active.len());
         for (j, &blk) in self.rssm.active.iter().enumerate() {
             let w = self.cfg.kl.get(blk);
             let (posts, priors): (Vec<&Dist>, Vec<&Dist>) =
                 rollout.posteriors.iter().zip(&rollout.priors).map(|(q, p)| (&q[j], &p[j])).unzip();
             let (kl, balanced) = Dist::balanced_kl(&posts, &priors, self.cfg.kl_balance, w.free_nats)?;
-            m.insert(format!("kl_{}", blk.name()), kl.to_scalar()?);
+            m.push(format!("kl_{}", blk.name()), &kl);
             terms.push((balanced * w.beta)?);
         }
         Ok(terms)
@@ -286,7 +288,7 @@ impl WorldModel {
         est: &Estimators,
         w: &Window,
         noise: &mut Noise,
-        m: &mut Metrics,
+        m: &mut Scalars,
     ) -> Result<(Vec<Tensor>, Tensor)> {
         let (seen, full, sr, rewards) = (w.seen, w.full, w.sr, w.rewards);
         let mut fit = Tensor::zeros((), candle_core::DType::F32, full.device())?;
@@ -336,26 +338,26 @@ impl WorldModel {
             let signed = match (baseline, cond) {
                 (None, _) => {
                     let value = barber_agakov(q, &input, y)?;
-                    m.insert(name.into(), value.to_scalar()?);
+                    m.push(name, &value);
                     value.neg()?
                 }
                 (Some(Some(q_c)), Some(c)) => {
                     fit = (fit + fit_loss(q_c, c, y)?)?;
                     let value = club(q, &input, y, &q_c.sample(c, noise)?)?;
-                    m.insert(name.into(), value.to_scalar()?);
+                    m.push(name, &value);
                     club_penalty(&value)?
                 }
                 _ => unreachable!("every CLUB term is conditional and has its baseline"),
             };
             terms.push((signed * lambda)?);
         }
-        m.insert("estimator_fit".into(), fit.to_scalar()?);
+        m.push("estimator_fit", &fit);
         Ok((terms, fit))
     }
 
     /// The per-block visualisation decoders' reconstruction losses of the first `vis_frames`
     /// frames, on detached latents: they join the backward pass but change nothing else.
-    fn visualisation_terms(&self, seen: &Observed, m: &mut Metrics) -> Result<Vec<Tensor>> {
+    fn visualisation_terms(&self, seen: &Observed, m: &mut Scalars) -> Result<Vec<Tensor>> {
         let n = self.cfg.vis_frames.min(seen.frames.dim(0)?);
         let mut terms = Vec::with_capacity(self.vis.len());
         for (dec, &blk) in self.vis.iter().zip(&self.rssm.active) {
@@ -363,8 +365,8 @@ impl WorldModel {
             terms.push(reconstruction_loss(&dec.forward(&f.detach())?, &seen.frames.narrow(0, 0, n)?)?);
         }
         if !terms.is_empty() {
-            let logged = terms.iter().map(|l| l.to_scalar::<f32>()).sum::<Result<f32>>()?;
-            m.insert("vis_recon".into(), logged);
+            let logged = terms.iter().skip(1).try_fold(terms[0].clone(), |a, b| a + b)?;
+            m.push("vis_recon", &logged);
         }
         Ok(terms)
     }
