@@ -12,6 +12,7 @@ use ifactor_cip::nn::params::Params;
 use ifactor_cip::world_model::config::REWARD_RELEVANT;
 use ifactor_cip::world_model::config::{Block, WorldModelConfig};
 use ifactor_cip::world_model::model::WorldModel;
+use ifactor_cip::world_model::rssm::{State, Transition};
 use rand::SeedableRng;
 
 fn bits(t: &Tensor) -> Vec<u32> {
@@ -38,12 +39,22 @@ fn swapping_the_irrelevant_blocks_leaves_imagined_rewards_and_continuation_uncha
     let j = rssm.slot(Block::Nn).unwrap();
     assert_ne!(bits(&start.z[j]), bits(&swapped.z[j]), "the swap changed the nn block");
     let actions: Vec<Tensor> = (0..5).map(|_| noise.normal(&(6, 2).into(), &Device::Cpu).unwrap()).collect();
-    let imagine = |s0| {
+    // Block by block (the CPU's step) and fused (a GPU's), each on its own.
+    for step in [Transition::Blocks(rssm), Transition::Fused(rssm.fused().unwrap())] {
+        swapped_rollouts_agree(&step, &model, &actions, &start, &swapped);
+    }
+}
+
+/// Imagined rewards and continuations from `start` and its swapped copy are bit-identical,
+/// and so are the reward-relevant blocks; an differs.
+fn swapped_rollouts_agree(step: &Transition, model: &WorldModel, actions: &[Tensor], start: &State, swapped: &State) {
+    let rssm = &model.rssm;
+    let imagine = |s0: State| {
         let mut noise = Noise::new(9);
         let mut s = s0;
         let mut out = Vec::new();
-        for a in &actions {
-            s = rssm.imagine(&s, a, &mut noise).unwrap();
+        for a in actions {
+            s = step.imagine(&s, a, &mut noise).unwrap();
             let sr = rssm.feature(&s, REWARD_RELEVANT).unwrap().unwrap();
             out.push((
                 bits(&model.reward.forward(&sr).unwrap()),
@@ -53,7 +64,7 @@ fn swapping_the_irrelevant_blocks_leaves_imagined_rewards_and_continuation_uncha
         (out, s)
     };
     let (original, end_a) = imagine(start.clone());
-    let (counterfactual_run, end_b) = imagine(swapped);
+    let (counterfactual_run, end_b) = imagine(swapped.clone());
     assert_eq!(original, counterfactual_run, "imagined rewards and continuation must be exactly unchanged");
     for b in [Block::Ar, Block::Nr] {
         let j = rssm.slot(b).unwrap();

@@ -7,7 +7,7 @@ use candle_core::{Device, Module, Result, Tensor};
 use crate::encoder::pixel::preprocess;
 use crate::nn::noise::Noise;
 use crate::world_model::model::WorldModel;
-use crate::world_model::rssm::State;
+use crate::world_model::rssm::{sample_all, State};
 
 pub struct OnlineFilter {
     pub state: State,
@@ -44,8 +44,7 @@ impl OnlineFilter {
         let embed = wm.encoder.forward(&preprocess(&frames)?)?;
         let (h, _) = wm.rssm.prior(&prev, &action)?;
         let posts = wm.rssm.posterior(&h, &embed)?;
-        let z =
-            posts.iter().map(|d| if sample { d.sample(noise) } else { Ok(d.mean.clone()) }).collect::<Result<_>>()?;
+        let z = if sample { sample_all(&posts, noise)? } else { posts.iter().map(|d| d.mean.clone()).collect() };
         self.state = State { h, z }.detach();
         Ok(&self.state)
     }

@@ -12,13 +12,21 @@
 //!
 //! so the reward-relevant part s^r = (ar, nr) is a closed latent MDP. The posterior
 //! q(z_t | h_t, e_t) is one MLP over all h and the frame embedding e_t, split per block.
+//!
+//! The parameters are per block. A step ([`Transition`]) runs them block by block on the
+//! CPU, where FLOPs set the speed, and all at once elsewhere ([`Fused`]), where kernel
+//! launches set the speed of small recurrent steps: there the blocks' layers are assembled
+//! into block-structured matrices whose off-table blocks are constant zeros, so one GRU runs
+//! over the concatenated h and one head gives every prior, about 25 ops a step instead of
+//! about 80. The zeros are not parameters: they get no gradient and stay zero.
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use super::config::{Block, WorldModelConfig, REWARD_RELEVANT};
+use crate::nn::dense::dense;
 use crate::nn::noise::Noise;
-use crate::nn::{softplus, GruCell};
+use crate::nn::{softplus, Act, GruCell};
 
 /// The blocks whose z block `b`'s transition reads, and whether it reads the action (the
 /// table above).
@@ -39,18 +47,6 @@ pub struct Dist {
 }
 
 impl Dist {
-    fn from_raw(raw: &Tensor, stoch: usize, min_std: f64) -> Result<Self> {
-        let mean = raw.narrow(D::Minus1, 0, stoch)?;
-        let std = (softplus(&raw.narrow(D::Minus1, stoch, stoch)?)? + min_std)?;
-        Ok(Dist { mean, std })
-    }
-
-    /// mean + std * eps, eps from the seeded noise source (reparameterised).
-    pub fn sample(&self, noise: &mut Noise) -> Result<Tensor> {
-        let eps = noise.normal(self.mean.shape(), self.mean.device())?;
-        &self.mean + (&self.std * eps)?
-    }
-
     /// KL(self || other), summed over the last dimension.
     pub fn kl(&self, other: &Dist) -> Result<Tensor> {
         let var_ratio = (&self.std / &other.std)?.sqr()?;
@@ -106,7 +102,9 @@ impl State {
     }
 }
 
-struct Transition {
+/// One block's transition parameters: x = ELU(input [z reads, a]), h = GRU(x, h), and the
+/// prior head p(z | h).
+struct BlockTransition {
     /// Slots (into [`Rssm::active`]) of the z it reads at t-1, and whether it reads a_t-1.
     reads: Vec<usize>,
     takes_action: bool,
@@ -116,10 +114,49 @@ struct Transition {
     prior_out: Linear,
 }
 
+impl BlockTransition {
+    /// h_t = GRU(x(z_t-1, a_t-1), h_t-1) of block slot `j` and its prior p(z_t | h_t).
+    fn step(&self, j: usize, prev: &State, prev_action: &Tensor, stoch: usize, min_std: f64) -> Result<(Tensor, Dist)> {
+        let mut inputs: Vec<&Tensor> = self.reads.iter().map(|&k| &prev.z[k]).collect();
+        if self.takes_action {
+            inputs.push(prev_action);
+        }
+        let x = self.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
+        let h = self.gru.step(&x, &prev.h[j])?;
+        let raw = self.prior_out.forward(&self.prior_hidden.forward(&h)?.elu(1.0)?)?;
+        let std = (softplus(&raw.narrow(D::Minus1, stoch, stoch)?)? + min_std)?;
+        Ok((h, Dist { mean: raw.narrow(D::Minus1, 0, stoch)?, std }))
+    }
+}
+
+/// One step of every block's transition, as a rollout runs it (see the module docs).
+pub enum Transition<'a> {
+    /// Block by block, each through its own layers: the fewest FLOPs.
+    Blocks(&'a Rssm),
+    /// All blocks in one pass: the fewest ops.
+    Fused(Fused),
+}
+
+/// Every block's transition as one step: the blocks' layers assembled into block-structured
+/// matrices (built once per rollout by [`Rssm::fused`], while the weights are fixed).
+pub struct Fused {
+    /// (n hidden, sum z + A): block j's rows see the z it reads and, for ar and an, a_t-1.
+    input: Linear,
+    /// Over [x of every block, h of every block]: r rows of all blocks, then u rows.
+    gru: GruCell,
+    /// Block-diagonal, h_j -> block j's hidden units.
+    prior_hidden: Linear,
+    /// Block-diagonal; every block's mean rows, then every block's std rows.
+    prior_out: Linear,
+    deter: Vec<usize>,
+    stoch: Vec<usize>,
+    min_std: f64,
+}
+
 pub struct Rssm {
     /// The blocks that are on, in [`Block::ALL`] order.
     pub active: Vec<Block>,
-    transitions: Vec<Transition>,
+    transitions: Vec<BlockTransition>,
     posterior_hidden: Linear,
     posterior_out: Linear,
     deter: Vec<usize>,
@@ -139,7 +176,7 @@ impl Rssm {
             let reads: Vec<usize> = (0..active.len()).filter(|&k| blocks.contains(&active[k])).collect();
             let input = reads.iter().map(|&k| stoch[k]).sum::<usize>() + if takes_action { action_dim } else { 0 };
             let vb = vb.pp(b.name());
-            transitions.push(Transition {
+            transitions.push(BlockTransition {
                 reads,
                 takes_action,
                 input: candle_nn::linear(input, cfg.hidden, vb.pp("input"))?,
@@ -230,33 +267,18 @@ impl Rssm {
         Tensor::cat(&parts, D::Minus1).map(Some)
     }
 
-    /// Block slot j's deterministic step: h_t = GRU(x(z_t-1, a_t-1), h_t-1).
-    fn deter_step(&self, j: usize, prev: &State, prev_action: &Tensor) -> Result<Tensor> {
-        let t = &self.transitions[j];
-        let mut inputs: Vec<&Tensor> = t.reads.iter().map(|&k| &prev.z[k]).collect();
-        if t.takes_action {
-            inputs.push(prev_action);
-        }
-        let x = t.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
-        t.gru.step(&x, &prev.h[j])
-    }
-
     /// The deterministic step and the priors: h_t = GRU(x(z_t-1, a_t-1), h_t-1), p(z_t | h_t).
+    /// (A rollout builds its [`Transition`] once and steps it.)
     pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
-        let mut hs = Vec::with_capacity(self.active.len());
-        let mut priors = Vec::with_capacity(self.active.len());
-        for j in 0..self.transitions.len() {
-            let h = self.deter_step(j, prev, prev_action)?;
-            priors.push(self.prior_given(j, &h)?);
-            hs.push(h);
-        }
-        Ok((hs, priors))
+        self.transition()?.prior(prev, prev_action)
     }
 
-    /// Block slot j's prior head, p(z_t | h_t).
-    fn prior_given(&self, j: usize, h: &Tensor) -> Result<Dist> {
-        let t = &self.transitions[j];
-        Dist::from_raw(&t.prior_out.forward(&t.prior_hidden.forward(h)?.elu(1.0)?)?, self.stoch[j], self.min_std)
+    /// The step for the device the weights are on: block by block on the CPU, fused elsewhere.
+    pub fn transition(&self) -> Result<Transition<'_>> {
+        Ok(match self.posterior_out.weight().device().is_cpu() {
+            true => Transition::Blocks(self),
+            false => Transition::Fused(self.fused()?),
+        })
     }
 
     /// The posterior's hidden layer, ELU(Linear([h_t of every block, e_t])).
@@ -266,33 +288,199 @@ impl Rssm {
         self.posterior_hidden.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)
     }
 
-    /// Offset of block slot j's mean among the posterior's outputs (its std follows all means).
-    fn stoch_offset(&self, j: usize) -> usize {
-        self.stoch[..j].iter().sum()
-    }
-
     /// q(z_t | h_t, e_t) for every block.
     pub fn posterior(&self, h: &[Tensor], embed: &Tensor) -> Result<Vec<Dist>> {
         let hidden = self.posterior_layer(h, embed)?;
-        let raw = self.posterior_out.forward(&hidden)?;
-        let total: usize = self.stoch.iter().sum();
-        let dists = (0..self.stoch.len())
-            .map(|j| {
-                let (offset, s) = (self.stoch_offset(j), self.stoch[j]);
-                let mean = raw.narrow(D::Minus1, offset, s)?;
-                let std_raw = raw.narrow(D::Minus1, total + offset, s)?;
-                Ok(Dist { mean, std: (softplus(&std_raw)? + self.min_std)? })
+        split_dists(&self.posterior_out.forward(&hidden)?, &self.stoch, self.min_std)
+    }
+
+    /// Every block's transition as one fused step, from the current weights.
+    pub fn fused(&self) -> Result<Fused> {
+        let n = self.active.len();
+        let hidden = vec![self.transitions[0].input.weight().dim(0)?; n];
+        let cols_in: Vec<usize> = self.stoch.iter().copied().chain([self.action_dim]).collect();
+        let input = assemble(&hidden, &cols_in, |j, k| {
+            let t = &self.transitions[j];
+            let w = t.input.weight();
+            if k == n {
+                return t.takes_action.then(|| w.narrow(1, w.dim(1)? - self.action_dim, self.action_dim)).transpose();
+            }
+            let Some(at) = t.reads.iter().position(|&r| r == k) else { return Ok(None) };
+            let offset = t.reads[..at].iter().map(|&r| self.stoch[r]).sum();
+            Ok(Some(w.narrow(1, offset, self.stoch[k])?))
+        })?;
+        let input_b = Tensor::cat(&self.transitions.iter().map(|t| bias(&t.input)).collect::<Result<Vec<_>>>()?, 0)?;
+        let gru = self.fused_gru(&hidden)?;
+        let diagonal = |rows: &[usize], cols: &[usize], layer: &dyn Fn(&BlockTransition) -> &Linear| {
+            assemble(rows, cols, |j, k| Ok((j == k).then(|| layer(&self.transitions[j]).weight().clone())))
+        };
+        let prior_hidden = Linear::new(
+            diagonal(&hidden, &self.deter, &|t| &t.prior_hidden)?,
+            Some(Tensor::cat(&self.transitions.iter().map(|t| bias(&t.prior_hidden)).collect::<Result<Vec<_>>>()?, 0)?),
+        );
+        // Means of every block, then stds: each block's rows [mean; std] split in two halves.
+        let halves: Vec<usize> = self.stoch.iter().chain(&self.stoch).copied().collect();
+        let half = |i: usize| (i / n, i % n);
+        let out_w = assemble(&halves, &hidden, |i, k| {
+            let (h, j) = half(i);
+            (j == k)
+                .then(|| self.transitions[j].prior_out.weight().narrow(0, h * self.stoch[j], self.stoch[j]))
+                .transpose()
+        })?;
+        let out_b = (0..2 * n)
+            .map(|i| {
+                let (h, j) = half(i);
+                bias(&self.transitions[j].prior_out)?.narrow(0, h * self.stoch[j], self.stoch[j])
             })
-            .collect::<Result<_>>()?;
-        Ok(dists)
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Fused {
+            input: Linear::new(input, Some(input_b)),
+            gru,
+            prior_hidden,
+            prior_out: Linear::new(out_w, Some(Tensor::cat(&out_b, 0)?)),
+            deter: self.deter.clone(),
+            stoch: self.stoch.clone(),
+            min_std: self.min_std,
+        })
+    }
+
+    /// The blocks' GRU cells as one cell over [x of every block, h of every block].
+    fn fused_gru(&self, hidden: &[usize]) -> Result<GruCell> {
+        let n = self.active.len();
+        let cells: Vec<[&Linear; 3]> = self.transitions.iter().map(|t| t.gru.layers()).collect();
+        // The gates: r rows of every block, then u rows; block j's gate rows read x_j and h_j.
+        let gate_rows: Vec<usize> = self.deter.iter().chain(&self.deter).copied().collect();
+        let gate_cols: Vec<usize> = hidden.iter().chain(&self.deter).copied().collect();
+        let gates = assemble(&gate_rows, &gate_cols, |i, k| {
+            let (gate, j) = (i / n, i % n);
+            let rows = cells[j][0].weight().narrow(0, gate * self.deter[j], self.deter[j])?;
+            Ok(match (k < n, k % n == j) {
+                (true, true) => Some(rows.narrow(1, 0, hidden[j])?),
+                (false, true) => Some(rows.narrow(1, hidden[j], self.deter[j])?),
+                _ => None,
+            })
+        })?;
+        let gates_b = (0..2 * n)
+            .map(|i| bias(cells[i % n][0])?.narrow(0, (i / n) * self.deter[i % n], self.deter[i % n]))
+            .collect::<Result<Vec<_>>>()?;
+        let diagonal = |cols: &[usize], which: usize| -> Result<Linear> {
+            let w = assemble(&self.deter, cols, |j, k| Ok((j == k).then(|| cells[j][which].weight().clone())))?;
+            let b = Tensor::cat(&cells.iter().map(|c| bias(c[which])).collect::<Result<Vec<_>>>()?, 0)?;
+            Ok(Linear::new(w, Some(b)))
+        };
+        Ok(GruCell::from_layers(
+            Linear::new(gates, Some(Tensor::cat(&gates_b, 0)?)),
+            diagonal(hidden, 1)?,
+            diagonal(&self.deter, 2)?,
+        ))
+    }
+}
+
+impl Transition<'_> {
+    /// h_t = GRU(x(z_t-1, a_t-1), h_t-1) and p(z_t | h_t) of every block.
+    pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
+        match self {
+            Transition::Fused(f) => f.prior(prev, prev_action),
+            Transition::Blocks(rssm) => {
+                let steps = rssm
+                    .transitions
+                    .iter()
+                    .enumerate()
+                    .map(|(j, t)| t.step(j, prev, prev_action, rssm.stoch[j], rssm.min_std));
+                Ok(steps.collect::<Result<Vec<_>>>()?.into_iter().unzip())
+            }
+        }
     }
 
     /// One imagined step under the priors of all blocks.
     pub fn imagine(&self, prev: &State, action: &Tensor, noise: &mut Noise) -> Result<State> {
         let (h, priors) = self.prior(prev, action)?;
-        let z = priors.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
-        Ok(State { h, z })
+        Ok(State { h, z: sample_all(&priors, noise)? })
     }
+}
+
+impl Fused {
+    /// h_t = GRU(x(z_t-1, a_t-1), h_t-1) and p(z_t | h_t) of every block, in one pass.
+    pub fn prior(&self, prev: &State, prev_action: &Tensor) -> Result<(Vec<Tensor>, Vec<Dist>)> {
+        let mut z: Vec<&Tensor> = prev.z.iter().collect();
+        z.push(prev_action);
+        let x = dense(&Tensor::cat(&z, D::Minus1)?, self.input.weight(), self.input.bias(), Some(Act::Elu))?;
+        let h = self.gru.step(&x, &Tensor::cat(&prev.h, D::Minus1)?)?;
+        let hidden = dense(&h, self.prior_hidden.weight(), self.prior_hidden.bias(), Some(Act::Elu))?;
+        let raw = dense(&hidden, self.prior_out.weight(), self.prior_out.bias(), None)?;
+        let mut offset = 0;
+        let hs = self
+            .deter
+            .iter()
+            .map(|&d| {
+                offset += d;
+                h.narrow(D::Minus1, offset - d, d)
+            })
+            .collect::<Result<_>>()?;
+        Ok((hs, split_dists(&raw, &self.stoch, self.min_std)?))
+    }
+}
+
+/// The bias of a layer built by `candle_nn::linear`, which always has one.
+fn bias(l: &Linear) -> Result<Tensor> {
+    l.bias().cloned().ok_or_else(|| candle_core::Error::Msg("a transition layer without a bias".into()))
+}
+
+/// The matrix whose block (i, k), of `rows[i]` x `cols[k]`, is `part(i, k)`, or constant
+/// zeros where that is None (a read the transition table forbids).
+fn assemble(rows: &[usize], cols: &[usize], part: impl Fn(usize, usize) -> Result<Option<Tensor>>) -> Result<Tensor> {
+    let mut device = None;
+    let mut grid = Vec::with_capacity(rows.len());
+    for i in 0..rows.len() {
+        let row: Vec<Option<Tensor>> = (0..cols.len()).map(|k| part(i, k)).collect::<Result<_>>()?;
+        device = device.or_else(|| row.iter().flatten().next().map(|t| t.device().clone()));
+        grid.push(row);
+    }
+    let device = device.ok_or_else(|| candle_core::Error::Msg("an all-zero transition matrix".into()))?;
+    let rows = grid
+        .into_iter()
+        .zip(rows)
+        .map(|(row, &r)| {
+            let parts = row
+                .into_iter()
+                .zip(cols)
+                .map(|(p, &c)| p.map_or_else(|| Tensor::zeros((r, c), candle_core::DType::F32, &device), Ok))
+                .collect::<Result<Vec<_>>>()?;
+            Tensor::cat(&parts, 1)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&rows, 0)
+}
+
+/// Per-block diagonal Gaussians from raw head outputs laid out as [every mean, every std].
+fn split_dists(raw: &Tensor, stoch: &[usize], min_std: f64) -> Result<Vec<Dist>> {
+    let total: usize = stoch.iter().sum();
+    let mut offset = 0;
+    stoch
+        .iter()
+        .map(|&s| {
+            offset += s;
+            let mean = raw.narrow(D::Minus1, offset - s, s)?;
+            let std_raw = raw.narrow(D::Minus1, total + offset - s, s)?;
+            Ok(Dist { mean, std: (softplus(&std_raw)? + min_std)? })
+        })
+        .collect()
+}
+
+/// A reparameterised sample mean + std * eps of each block's z. The noise of every block is
+/// drawn block after block, (rows, z_b) each, and moved to the device in one transfer.
+pub fn sample_all(dists: &[Dist], noise: &mut Noise) -> Result<Vec<Tensor>> {
+    let sizes: Vec<usize> = dists.iter().map(|d| d.mean.elem_count()).collect();
+    let eps = noise.normal(&sizes.iter().sum::<usize>().into(), dists[0].mean.device())?;
+    let mut offset = 0;
+    dists
+        .iter()
+        .zip(sizes)
+        .map(|(d, n)| {
+            offset += n;
+            &d.mean + (&d.std * eps.narrow(0, offset - n, n)?.reshape(d.mean.shape())?)?
+        })
+        .collect()
 }
 
 /// A posterior rollout over a sequence: per time step, the state and both distributions.
@@ -309,10 +497,11 @@ impl Rssm {
         let batch = embeds[0].dim(0)?;
         let mut state = self.initial(batch, embeds[0].device())?;
         let mut out = Rollout { states: Vec::new(), posteriors: Vec::new(), priors: Vec::new() };
+        let step = self.transition()?;
         for (e, a) in embeds.iter().zip(prev_actions) {
-            let (h, priors) = self.prior(&state, a)?;
+            let (h, priors) = step.prior(&state, a)?;
             let posts = self.posterior(&h, e)?;
-            let z = posts.iter().map(|d| d.sample(noise)).collect::<Result<_>>()?;
+            let z = sample_all(&posts, noise)?;
             state = State { h, z };
             out.states.push(state.clone());
             out.posteriors.push(posts);
@@ -381,27 +570,47 @@ mod tests {
             == 0.0));
     }
 
-    fn prior_means(rssm: &Rssm, state: &State, action: &Tensor) -> Vec<Vec<u32>> {
-        rssm.prior(state, action).unwrap().1.iter().map(|d| [bits(&d.mean), bits(&d.std)].concat()).collect()
+    /// Both steps: block by block, and fused.
+    fn both(rssm: &Rssm) -> [Transition<'_>; 2] {
+        [Transition::Blocks(rssm), Transition::Fused(rssm.fused().unwrap())]
+    }
+
+    fn prior_means(step: &Transition, state: &State, action: &Tensor) -> Vec<Vec<u32>> {
+        step.prior(state, action).unwrap().1.iter().map(|d| [bits(&d.mean), bits(&d.std)].concat()).collect()
     }
 
     /// Perturb h and z of `blocks` at t-1: the priors of `closed` stay bit-identical, those of
     /// `open` change.
     fn check_reads(cfg: &WorldModelConfig, blocks: [Block; 2], closed: [Block; 2], open: &[Block]) {
-        let (rssm, state, action, mut noise) = setup_with(cfg);
-        let before = prior_means(&rssm, &state, &action);
+        check_reads_of(&setup_with(cfg).0, blocks, closed, open);
+    }
+
+    fn check_reads_of(rssm: &Rssm, blocks: [Block; 2], closed: [Block; 2], open: &[Block]) {
+        let mut noise = Noise::new(1);
+        let state = State {
+            h: rssm.deter.iter().map(|&d| noise.normal(&(2, d).into(), &Device::Cpu).unwrap()).collect(),
+            z: rssm.stoch.iter().map(|&s| noise.normal(&(2, s).into(), &Device::Cpu).unwrap()).collect(),
+        };
+        let action = noise.normal(&(2, 3).into(), &Device::Cpu).unwrap();
         let mut perturbed = state.clone();
         for b in blocks {
             let j = rssm.slot(b).unwrap();
             perturbed.z[j] = noise.normal(perturbed.z[j].shape(), &Device::Cpu).unwrap();
             perturbed.h[j] = noise.normal(perturbed.h[j].shape(), &Device::Cpu).unwrap();
         }
-        let after = prior_means(&rssm, &perturbed, &action);
-        for b in closed {
-            assert_eq!(before[b as usize], after[b as usize], "prior of {} changed", b.name());
-        }
-        for &b in open {
-            assert_ne!(before[b as usize], after[b as usize], "prior of {} should read the perturbed blocks", b.name());
+        for step in both(rssm) {
+            let (before, after) = (prior_means(&step, &state, &action), prior_means(&step, &perturbed, &action));
+            for b in closed {
+                assert_eq!(before[b as usize], after[b as usize], "prior of {} changed", b.name());
+            }
+            for &b in open {
+                assert_ne!(
+                    before[b as usize],
+                    after[b as usize],
+                    "prior of {} should read the perturbed blocks",
+                    b.name()
+                );
+            }
         }
     }
 
@@ -415,16 +624,104 @@ mod tests {
         );
     }
 
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    }
+
+    #[test]
+    fn the_assembled_step_is_each_blocks_own_transition_with_its_gradients() {
+        let params = Params::new(0);
+        let rssm = Rssm::new(params.builder(&Device::Cpu), &WorldModelConfig::default(), 16, 3).unwrap();
+        let mut noise = Noise::new(1);
+        let prev = State {
+            h: rssm.deter.iter().map(|&d| noise.normal(&(5, d).into(), &Device::Cpu).unwrap()).collect(),
+            z: rssm.stoch.iter().map(|&s| noise.normal(&(5, s).into(), &Device::Cpu).unwrap()).collect(),
+        };
+        let action = noise.normal(&(5, 3).into(), &Device::Cpu).unwrap();
+        let [blocks, fused] = both(&rssm);
+        let (hs, priors) = fused.prior(&prev, &action).unwrap();
+        let (block_hs, block_priors) = blocks.prior(&prev, &action).unwrap();
+        let weights: Vec<(Tensor, Tensor)> = (0..4)
+            .map(|j| {
+                (
+                    noise.normal(&(5, rssm.deter[j]).into(), &Device::Cpu).unwrap(),
+                    noise.normal(&(5, rssm.stoch[j]).into(), &Device::Cpu).unwrap(),
+                )
+            })
+            .collect();
+        let mut fused_loss = Vec::new();
+        let mut block_loss = Vec::new();
+        for j in 0..4 {
+            let (h, d) = (block_hs[j].clone(), block_priors[j].clone());
+            assert!(max_diff(&h, &hs[j]) < 1e-5 && max_diff(&d.mean, &priors[j].mean) < 1e-5, "block {j}");
+            assert!(max_diff(&d.std, &priors[j].std) < 1e-5, "block {j}");
+            let (wh, wz) = &weights[j];
+            let loss = |h: &Tensor, d: &Dist| {
+                ((h * wh).unwrap().sum_all().unwrap() + ((&d.mean + &d.std).unwrap() * wz).unwrap().sum_all().unwrap())
+                    .unwrap()
+            };
+            fused_loss.push(loss(&hs[j], &priors[j]));
+            block_loss.push(loss(&h, &d));
+        }
+        let sum = |l: Vec<Tensor>| Tensor::stack(&l, 0).unwrap().sum_all().unwrap().backward().unwrap();
+        let (fused, blocks) = (sum(fused_loss), sum(block_loss));
+        let mut checked = 0;
+        for (name, var) in params.vars().into_iter().filter(|(n, _)| !n.starts_with("posterior")) {
+            let (f, b) = (fused.get(var.as_tensor()).unwrap(), blocks.get(var.as_tensor()).unwrap());
+            checked += 1;
+            let scale = b.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap().max(1e-3);
+            assert!(max_diff(f, b) / scale < 1e-4, "{name}: {} of {scale}", max_diff(f, b));
+        }
+        assert_eq!(checked, 4 * 6 * 2, "weight and bias of every block's input, three GRU and two prior layers");
+    }
+
+    #[test]
+    fn off_table_entries_stay_exactly_zero_and_the_structure_holds_after_training() {
+        let params = Params::new(0);
+        let cfg = WorldModelConfig::default();
+        let rssm = Rssm::new(params.builder(&Device::Cpu), &cfg, 16, 3).unwrap();
+        let mut opt = crate::nn::optim::Adam::new(params.vars(), Default::default()).unwrap();
+        let mut noise = Noise::new(2);
+        // Steps of Adam on the KL of a short posterior rollout through the fused step.
+        for _ in 0..30 {
+            let step = rssm.fused().unwrap();
+            let mut state = rssm.initial(6, &Device::Cpu).unwrap();
+            let mut kl = Vec::new();
+            for _ in 0..4 {
+                let action = noise.normal(&(6, 3).into(), &Device::Cpu).unwrap();
+                let (h, priors) = step.prior(&state, &action).unwrap();
+                let posts = rssm.posterior(&h, &noise.normal(&(6, 16).into(), &Device::Cpu).unwrap()).unwrap();
+                kl.extend(posts.iter().zip(&priors).map(|(q, p)| q.kl(p).unwrap().mean_all().unwrap()));
+                state = State { h, z: sample_all(&posts, &mut noise).unwrap() };
+            }
+            opt.step(&Tensor::stack(&kl, 0).unwrap().sum_all().unwrap().backward().unwrap()).unwrap();
+        }
+        // ar's input rows: the z of an and nn are zeros (columns after ar and nr).
+        let t = rssm.fused().unwrap();
+        let w = t.input.weight();
+        let (hidden, sr) = (cfg.hidden, rssm.stoch[0] + rssm.stoch[1]);
+        let forbidden = w.narrow(0, 0, 2 * hidden).unwrap().narrow(1, sr, rssm.stoch[2] + rssm.stoch[3]).unwrap();
+        assert_eq!(forbidden.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+        // nr and nn rows never see the action (the last columns).
+        for j in [1, 3] {
+            let rows = w.narrow(0, j * hidden, hidden).unwrap().narrow(1, w.dim(1).unwrap() - 3, 3).unwrap();
+            assert_eq!(rows.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0, "block {j}");
+        }
+        check_reads_of(&rssm, [Block::An, Block::Nn], [Block::Ar, Block::Nr], &[Block::An, Block::Nn]);
+    }
+
     #[test]
     fn the_action_enters_only_ar_and_an() {
         let (rssm, state, action, mut noise) = setup();
-        let before = prior_means(&rssm, &state, &action);
-        let after = prior_means(&rssm, &state, &noise.normal(action.shape(), &Device::Cpu).unwrap());
-        for b in [Block::Nr, Block::Nn] {
-            assert_eq!(before[b as usize], after[b as usize], "prior of {} read the action", b.name());
-        }
-        for b in [Block::Ar, Block::An] {
-            assert_ne!(before[b as usize], after[b as usize], "prior of {} ignores the action", b.name());
+        let other = noise.normal(action.shape(), &Device::Cpu).unwrap();
+        for step in both(&rssm) {
+            let (before, after) = (prior_means(&step, &state, &action), prior_means(&step, &state, &other));
+            for b in [Block::Nr, Block::Nn] {
+                assert_eq!(before[b as usize], after[b as usize], "prior of {} read the action", b.name());
+            }
+            for b in [Block::Ar, Block::An] {
+                assert_ne!(before[b as usize], after[b as usize], "prior of {} ignores the action", b.name());
+            }
         }
     }
 
