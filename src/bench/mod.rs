@@ -6,6 +6,7 @@ pub mod encdec;
 pub mod env;
 pub mod gemm;
 pub mod lingam;
+pub mod rssm;
 pub mod sac;
 pub mod sac_loop;
 pub mod world_model;
@@ -74,6 +75,20 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
     },
+    /// The four-block RSSM stepped block by block against fused, forward and backward.
+    Rssm {
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
+        /// The posterior rollout, BxT.
+        #[arg(long, default_value = "50x50")]
+        observe: String,
+        /// The imagination, NxH (N start states, H steps).
+        #[arg(long, default_value = "2500x15")]
+        imagine: String,
+        #[arg(long, default_value_t = 2)]
+        rounds: usize,
+    },
     /// DirectLiNGAM: ours against the lingam package on the same data.
     Lingam {
         /// Also run lingam.DirectLiNGAM (in the venv).
@@ -125,8 +140,9 @@ pub enum BenchCommand {
 }
 
 /// "BxT" as (B, T).
-fn parse_size(text: &str) -> Result<(usize, usize)> {
-    let bad = || Error::config("--sizes", format!("{text:?} is not BxT, e.g. 16x50"));
+/// `BxT` (or `NxH`) as two positive numbers; an error names `flag`.
+fn parse_size(flag: &str, text: &str) -> Result<(usize, usize)> {
+    let bad = || Error::config(flag, format!("{text:?} is not BxT, e.g. 16x50"));
     let (b, t) = text.split_once('x').ok_or_else(bad)?;
     let (b, t): (usize, usize) = (b.parse().map_err(|_| bad())?, t.parse().map_err(|_| bad())?);
     if b * t == 0 {
@@ -146,13 +162,24 @@ pub fn run(what: BenchCommand) -> Result<String> {
         }
         BenchCommand::Conv { batch, steps } => conv::run(batch, steps)?.to_string(),
         BenchCommand::Encdec { peer, builtin, steps, rounds, sizes } => {
-            let sizes = sizes.iter().map(|s| parse_size(s).map(|(b, t)| (s.clone(), b * t))).collect::<Result<_>>()?;
+            let sizes = sizes
+                .iter()
+                .map(|s| parse_size("--sizes", s).map(|(b, t)| (s.clone(), b * t)))
+                .collect::<Result<_>>()?;
             encdec::EncDecBench { sizes, steps, rounds, peer, builtin }.run()?.to_string()
         }
         BenchCommand::WorldModel { peer, device, steps, rounds, sizes } => {
-            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
+            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
             world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
         }
+        BenchCommand::Rssm { device, observe, imagine, rounds } => rssm::RssmBench {
+            device,
+            observe: parse_size("--observe", &observe)?,
+            imagine: parse_size("--imagine", &imagine)?,
+            rounds,
+        }
+        .run()?
+        .to_string(),
         BenchCommand::Lingam { peer, n, p } => lingam::run(n, &p, peer)?.to_string(),
         BenchCommand::Sac { peer, state, action, hidden, batch, steps, rounds } => {
             sac::SacBench { state, action, hidden, batch, steps, rounds, peer }.run()?.to_string()

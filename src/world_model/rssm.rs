@@ -494,10 +494,20 @@ impl Rssm {
     /// Filter a sequence: `embeds[t]` (B, E) and `prev_actions[t]` (B, A), the action that led
     /// to frame t (zeros at t = 0), from the zero state.
     pub fn observe(&self, embeds: &[Tensor], prev_actions: &[Tensor], noise: &mut Noise) -> Result<Rollout> {
+        self.observe_with(&self.transition()?, embeds, prev_actions, noise)
+    }
+
+    /// [`Rssm::observe`] through the given step.
+    pub fn observe_with(
+        &self,
+        step: &Transition,
+        embeds: &[Tensor],
+        prev_actions: &[Tensor],
+        noise: &mut Noise,
+    ) -> Result<Rollout> {
         let batch = embeds[0].dim(0)?;
         let mut state = self.initial(batch, embeds[0].device())?;
         let mut out = Rollout { states: Vec::new(), posteriors: Vec::new(), priors: Vec::new() };
-        let step = self.transition()?;
         for (e, a) in embeds.iter().zip(prev_actions) {
             let (h, priors) = step.prior(&state, a)?;
             let posts = self.posterior(&h, e)?;
