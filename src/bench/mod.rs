@@ -6,6 +6,7 @@ pub mod encdec;
 pub mod env;
 pub mod gemm;
 pub mod lingam;
+pub mod parity;
 pub mod rssm;
 pub mod sac;
 pub mod sac_loop;
@@ -74,6 +75,15 @@ pub enum BenchCommand {
         /// Batch sizes as BxT, e.g. 16x50.
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
+    },
+    /// The world-model loss and every gradient on a device against the CPU (fails beyond 1e-3).
+    Parity {
+        /// cuda or cuda:N (cpu compares the CPU with itself).
+        #[arg(long, default_value = "cuda")]
+        device: DeviceSpec,
+        /// The batch, BxT.
+        #[arg(long, default_value = "4x10")]
+        size: String,
     },
     /// The four-block RSSM stepped block by block against fused, forward and backward.
     Rssm {
@@ -172,6 +182,10 @@ pub fn run(what: BenchCommand) -> Result<String> {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
             world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
         }
+        BenchCommand::Parity { device, size } => {
+            let (b, t) = parse_size("--size", &size)?;
+            parity::run(device, b, t)?.to_string()
+        }
         BenchCommand::Rssm { device, observe, imagine, rounds } => rssm::RssmBench {
             device,
             observe: parse_size("--observe", &observe)?,
@@ -207,9 +221,9 @@ pub fn rate(steps: usize, mut step: impl FnMut() -> ifactor_cip::Result<()>) -> 
 pub fn peer_python() -> Result<PathBuf> {
     let python = match std::env::var_os("CIP_BENCH_PYTHON") {
         Some(p) => PathBuf::from(p),
-        None => venv::locate()
-            .map(|e| e.repo.join(".venv-bench/bin/python"))
-            .unwrap_or_else(|_| PathBuf::from(".venv-bench/bin/python")),
+        None => {
+            venv::repo().map(|r| r.join(".venv-bench/bin/python")).unwrap_or_else(|_| ".venv-bench/bin/python".into())
+        }
     };
     let ok = Command::new(&python).args(["-c", "import torch"]).output().map(|o| o.status.success()).unwrap_or(false);
     if !ok {
@@ -234,7 +248,7 @@ pub fn peer_flags(pairs: &[(&str, String)], cip: bool) -> Vec<String> {
 /// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.
 pub fn peer_ms(script: &str, args: &[String]) -> Result<f64> {
     let python = peer_python()?;
-    let repo = venv::locate()?.repo;
+    let repo = venv::repo()?;
     let out =
         Command::new(&python).current_dir(&repo).arg(script).args(args).output().map_err(|e| Error::io(&python, e))?;
     if !out.status.success() {

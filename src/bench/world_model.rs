@@ -17,10 +17,10 @@ use ifactor_cip::world_model::batch::Batch;
 use ifactor_cip::world_model::config::WorldModelConfig;
 use ifactor_cip::world_model::learner::WorldModelLearner;
 
-const ACTION_DIM: usize = 6;
+pub const ACTION_DIM: usize = 6;
 
 /// A batch in host memory, as the replay holds it.
-fn synthetic(batch: usize, length: usize) -> Result<Batch> {
+pub fn synthetic(batch: usize, length: usize) -> Result<Batch> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let d = Device::Cpu;
     let frames: Vec<u8> = (0..batch * length * 64 * 64 * 3).map(|_| rng.random()).collect();

@@ -31,13 +31,19 @@ fn find_repo_from(start: &Path) -> Option<PathBuf> {
     start.ancestors().find(|d| d.join("envs_py").join("__init__.py").is_file()).map(Path::to_path_buf)
 }
 
-/// Locate the repo and the venv (see the module docs).
-pub fn locate() -> Result<PythonEnv> {
+/// The checkout cip runs in: the first directory holding `envs_py`, above the working
+/// directory or the binary.
+pub fn repo() -> Result<PathBuf> {
     let starts =
         [std::env::current_dir().ok(), std::env::current_exe().ok().and_then(|p| p.parent().map(Path::to_path_buf))];
-    let repo = starts.iter().flatten().find_map(|s| find_repo_from(s)).ok_or_else(|| {
+    starts.iter().flatten().find_map(|s| find_repo_from(s)).ok_or_else(|| {
         Error::Python("cannot find the envs_py package: run cip from inside the ifactor-cip checkout".into())
-    })?;
+    })
+}
+
+/// Locate the repo and the venv (see the module docs).
+pub fn locate() -> Result<PythonEnv> {
+    let repo = repo()?;
     let venv = match std::env::var_os(VENV_VAR) {
         Some(v) => PathBuf::from(v),
         None => repo.join(".venv"),
