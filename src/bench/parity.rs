@@ -60,7 +60,7 @@ pub fn run(device: DeviceSpec, batch: usize, length: usize) -> Result<Value> {
     for (name, err) in rows.iter().take(8) {
         println!("  {name:<60} {err:.2e}");
     }
-    let bad: Vec<&(String, f64)> = rows.iter().filter(|(_, e)| !(*e <= TOLERANCE)).collect();
+    let bad: Vec<&(String, f64)> = rows.iter().filter(|(_, e)| e.is_nan() || *e > TOLERANCE).collect();
     let n = rows.len();
     if !bad.is_empty() {
         let list: Vec<String> = bad.iter().map(|(k, e)| format!("{k} ({e:.2e})")).collect();
