@@ -3,7 +3,7 @@
 //! and a one-hot categorical for discrete ones (REINFORCE, or straight-through gradients).
 //! Noise comes from the seeded [`Noise`] source.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::config::ActorCriticConfig;
@@ -125,19 +125,7 @@ impl OneHotCategorical {
     pub fn sample(&self, s: &Tensor, noise: &mut Noise) -> Result<Sample> {
         let logp = mixed_log_probs(&self.net.forward(s)?, self.unimix)?;
         let probs = logp.exp()?;
-        let rows = probs.dim(0)?;
-        let p = probs.to_vec2::<f32>()?;
-        let u = noise.uniform(&(rows,).into(), s.device())?.to_vec1::<f32>()?;
-        let mut one_hot = vec![0f32; rows * self.n];
-        for (r, (pr, &ur)) in p.iter().zip(&u).enumerate() {
-            let mut acc = 0f32;
-            let k = pr.iter().position(|&q| {
-                acc += q;
-                ur < acc
-            });
-            one_hot[r * self.n + k.unwrap_or(self.n - 1)] = 1.0;
-        }
-        let hard = Tensor::from_vec(one_hot, (rows, self.n), s.device())?;
+        let hard = inverse_cdf(&probs, &noise.uniform(&(probs.dim(0)?, 1).into(), s.device())?)?;
         let log_prob = (&hard * &logp)?.sum(D::Minus1)?;
         let entropy = (&probs * &logp)?.sum(D::Minus1)?.neg()?;
         let action = if self.straight_through { (&hard + (&probs - probs.detach())?)? } else { hard };
@@ -151,15 +139,24 @@ impl OneHotCategorical {
     }
 }
 
-/// Rows of indices (B,) as one-hot rows (B, n).
+/// Rows of indices (B,) u32 as one-hot rows (B, n), where they are.
 fn one_hot(idx: &Tensor, n: usize) -> Result<Tensor> {
-    let device = idx.device().clone();
-    let idx = idx.to_vec1::<u32>()?;
-    let mut rows = vec![0f32; idx.len() * n];
-    for (r, &k) in idx.iter().enumerate() {
-        rows[r * n + k as usize] = 1.0;
+    let columns = Tensor::arange(0u32, n as u32, idx.device())?.unsqueeze(0)?;
+    columns.broadcast_eq(&idx.unsqueeze(1)?)?.to_dtype(DType::F32)
+}
+
+/// One-hot rows of k = the first index at which the running sum of a row of `probs` (B, n)
+/// exceeds its `u` (B, 1), or the last where rounding leaves none: ops on the device, no
+/// read. The running sums are the sequential f32 adds p_0, p_0 + p_1, ...
+fn inverse_cdf(probs: &Tensor, u: &Tensor) -> Result<Tensor> {
+    let n = probs.dim(D::Minus1)?;
+    let mut acc = probs.narrow(D::Minus1, 0, 1)?;
+    let mut below = acc.le(u)?.to_dtype(DType::U32)?;
+    for k in 1..n {
+        acc = (acc + probs.narrow(D::Minus1, k, 1)?)?;
+        below = (below + acc.le(u)?.to_dtype(DType::U32)?)?;
     }
-    Tensor::from_vec(rows, (idx.len(), n), &device)
+    one_hot(&below.minimum((n - 1) as u32)?.squeeze(1)?, n)
 }
 
 /// The actor of either kind of action space.
@@ -237,6 +234,31 @@ impl Actor {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_inverse_cdf_picks_the_first_running_sum_above_u_as_a_host_loop_does() {
+        let mut noise = Noise::new(11);
+        for n in [2, 3, 6] {
+            let probs = log_softmax(&noise.normal(&(3000, n).into(), &Device::Cpu).unwrap()).unwrap().exp().unwrap();
+            let u = noise.uniform(&(3000, 1).into(), &Device::Cpu).unwrap();
+            let got = inverse_cdf(&probs, &u).unwrap().argmax(1).unwrap().to_vec1::<u32>().unwrap();
+            let (p, u) = (probs.to_vec2::<f32>().unwrap(), u.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            for (r, (row, &ur)) in p.iter().zip(&u).enumerate() {
+                let mut acc = 0f32;
+                let k = row.iter().position(|&q| {
+                    acc += q;
+                    ur < acc
+                });
+                assert_eq!(got[r] as usize, k.unwrap_or(n - 1), "n = {n}, row {r}: {row:?}, u = {ur}");
+            }
+        }
+        // u past the last running sum (rounding) takes the last action.
+        let edge = inverse_cdf(
+            &Tensor::new(&[[0.5f32, 0.25]], &Device::Cpu).unwrap(),
+            &Tensor::new(&[[0.9f32]], &Device::Cpu).unwrap(),
+        );
+        assert_eq!(edge.unwrap().to_vec2::<f32>().unwrap(), vec![vec![0.0, 1.0]]);
+    }
     use crate::nn::params::Params;
     use candle_core::Device;
 
