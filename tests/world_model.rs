@@ -109,7 +109,8 @@ fn losses_fall_on_a_fixed_dataset() {
     for i in 0..150 {
         last = learner.step(&batch(&replay, 100 + i), &mut noise).unwrap().0;
     }
-    let last = learner.model.loss(&fixed, &learner.estimators, &mut noise).map(|l| l.metrics.read().unwrap()).unwrap_or(last);
+    let last =
+        learner.model.loss(&fixed, &learner.estimators, &mut noise).map(|l| l.metrics.read().unwrap()).unwrap_or(last);
     for key in ["recon", "reward", "total"] {
         assert!(last[key] < 0.8 * first[key], "{key}: {} -> {}", first[key], last[key]);
     }
