@@ -15,7 +15,7 @@ use std::process::Command;
 use serde_json::{Map, Value};
 
 /// Columns that time the run rather than compute it.
-const WALL_CLOCK: &[&str] = &["wall_s", "updates_per_s"];
+const WALL_CLOCK: &[&str] = &["wall_s", "updates_per_s", "env_steps_per_s"];
 
 /// The SIMD width that picks the matrix kernels.
 fn cpu_kind() -> &'static str {

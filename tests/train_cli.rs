@@ -218,7 +218,7 @@ fn rows(dir: &Path) -> Vec<serde_json::Map<String, serde_json::Value>> {
         .lines()
         .map(|l| {
             let mut row: serde_json::Map<String, serde_json::Value> = serde_json::from_str(l).unwrap();
-            row.retain(|k, _| !["wall_s", "updates_per_s"].contains(&k.as_str()));
+            row.retain(|k, _| !["wall_s", "updates_per_s", "env_steps_per_s"].contains(&k.as_str()));
             row
         })
         .collect()

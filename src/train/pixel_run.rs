@@ -213,6 +213,8 @@ pub struct PixelRun<'a> {
     device: Device,
     counters: Counters,
     start: Instant,
+    /// When the last metrics row was written, and the env steps then.
+    last_row: (Instant, u64),
 }
 
 impl<'a> PixelRun<'a> {
@@ -240,6 +242,7 @@ impl<'a> PixelRun<'a> {
             Start::fresh(cfg, &spec, env, &seeds)?
         };
         let Start { replay, collector, counters, rngs: [action_rng, replay_rng, noise, act_noise] } = start;
+        let collector_steps = collector.env_steps;
         Ok(PixelRun {
             cfg,
             learner,
@@ -255,6 +258,7 @@ impl<'a> PixelRun<'a> {
             seeds,
             device,
             start: Instant::now(),
+            last_row: (Instant::now(), collector_steps),
         })
     }
 
@@ -372,6 +376,9 @@ impl<'a> PixelRun<'a> {
         row.insert("env_faults".into(), self.collector.faults as f64);
         row.insert("updates".into(), self.counters.updates as f64);
         row.insert("updates_per_s".into(), updates_per_s);
+        // Env steps per second of wall time since the last row, collection and updates both.
+        let (since, from) = std::mem::replace(&mut self.last_row, (Instant::now(), steps));
+        row.insert("env_steps_per_s".into(), (steps - from) as f64 / since.elapsed().as_secs_f64());
         row.insert("wall_s".into(), self.start.elapsed().as_secs_f64());
         Ok(row)
     }
@@ -503,9 +510,10 @@ fn bar_message(row: &Row) -> String {
 fn row_line(row: &Row, total: usize) -> String {
     let get = |k: &str| row.get(k).copied();
     let mut line = format!(
-        "env steps {:>8}/{total} | updates {:>6} | {:.2} upd/s | recon {:.1} kl_ar {:.2}",
+        "env steps {:>8}/{total} | updates {:>6} | {:.0} env steps/s | {:.2} upd/s | recon {:.1} kl_ar {:.2}",
         get("env_steps").unwrap_or(0.0),
         get("updates").unwrap_or(0.0),
+        get("env_steps_per_s").unwrap_or(0.0),
         get("updates_per_s").unwrap_or(0.0),
         get("recon").unwrap_or(0.0),
         get("kl_ar").unwrap_or(0.0)
