@@ -11,9 +11,9 @@
 #                                            4 minutes
 #
 # On the GPU it runs `cip bench parity` (the world-model loss and every gradient against the
-# CPU), `cip bench rssm` (block by block against fused) and `cip bench world-model --peer`
-# (against PyTorch CUDA eager on the same card), and prints a table last, with the GPU's
-# peak memory. Not yet: a paper-scale `cip train` there, which needs an env bridge that does
+# CPU), `cip bench rssm` (block by block against fused), `cip bench world-model --peer`
+# (against PyTorch CUDA eager on the same card) and `cip bench actor-critic`, and prints a
+# table last, with the GPU's peak memory. Not yet: a paper-scale `cip train` there, which needs an env bridge that does
 # not embed this machine's Python (see docs/gpu.md).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -60,6 +60,7 @@ if [ "$DRY" = 1 ]; then
   "$RUN/cip" bench parity --device cpu --size 2x4 | tail -1
   "$RUN/cip" bench rssm --device cpu --observe 4x5 --imagine 16x3 --rounds 1 | tail -1
   "$RUN/cip" bench world-model --device cpu --sizes 2x4 --steps 1 | tail -1
+  "$RUN/cip" bench actor-critic --device cpu --sizes 2x4 --steps 1 | tail -1
   say "dry run passed: the bundle starts and runs its CPU paths"
   exit 0
 fi
@@ -79,7 +80,8 @@ gpu=$(nvidia-smi --query-gpu=name,driver_version --format=csv,noheader)
 status=0
 timeout 120 "$RUN/cip" bench parity --device cuda --size 4x10 | tee "$OUT/parity.txt" || status=1
 timeout 120 "$RUN/cip" bench rssm --device cuda | tee "$OUT/rssm.txt" || status=1
-timeout 300 "$RUN/cip" bench world-model --device cuda --peer --steps 5 --rounds 2 | tee "$OUT/world_model.txt" || status=1
+timeout 240 "$RUN/cip" bench world-model --device cuda --peer --steps 5 --rounds 2 | tee "$OUT/world_model.txt" || status=1
+timeout 60 "$RUN/cip" bench actor-critic --device cuda --steps 3 | tee "$OUT/actor_critic.txt" || status=1
 kill $WATCH 2>/dev/null || true
 peak=$(sort -n "$OUT/memory.csv" | tail -1)
 echo
@@ -92,6 +94,9 @@ for rollout in observe imagine; do
 done
 for size in 16x50 50x50; do
   echo "| world-model update $size: ours / PyTorch ms (ratio) | $(grep "^$size " "$OUT/world_model.txt" | awk '{print $2 " / " $3 " (" $4 ")"}') |"
+done
+for size in 16x50 50x50; do
+  echo "| actor-critic update $size (H = 15 from every state): ms | $(grep "^$size " "$OUT/actor_critic.txt" | awk '{print $2}') |"
 done
 echo "| peak GPU memory | ${peak:-?} MiB |"
 exit $status

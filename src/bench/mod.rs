@@ -1,6 +1,7 @@
 //! `cip bench ...`: side-by-side benchmarks. Each prints a table for people and, as its last
 //! line, one JSON object with the figures and their ratios.
 
+pub mod actor_critic;
 pub mod conv;
 pub mod encdec;
 pub mod env;
@@ -72,6 +73,17 @@ pub enum BenchCommand {
         steps: usize,
         #[arg(long, default_value_t = 1)]
         rounds: usize,
+        /// Batch sizes as BxT, e.g. 16x50.
+        #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
+        sizes: Vec<String>,
+    },
+    /// One CIP actor-critic update (imagination from every posterior state, H = 15).
+    ActorCritic {
+        /// cpu, cuda or cuda:N.
+        #[arg(long, default_value = "cpu")]
+        device: DeviceSpec,
+        #[arg(long, default_value_t = 2)]
+        steps: usize,
         /// Batch sizes as BxT, e.g. 16x50.
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
@@ -181,6 +193,10 @@ pub fn run(what: BenchCommand) -> Result<String> {
         BenchCommand::WorldModel { peer, device, steps, rounds, sizes } => {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
             world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
+        }
+        BenchCommand::ActorCritic { device, steps, sizes } => {
+            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
+            actor_critic::run(device, &sizes, steps)?.to_string()
         }
         BenchCommand::Parity { device, size } => {
             let (b, t) = parse_size("--size", &size)?;
