@@ -14,7 +14,6 @@ use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::env::ActionSpace;
 use ifactor_cip::error::Result;
 use ifactor_cip::nn::noise::Noise;
-use ifactor_cip::world_model::batch::Batch;
 use ifactor_cip::world_model::learner::WorldModelLearner;
 
 pub fn run(device: DeviceSpec, sizes: &[(usize, usize)], steps: usize) -> Result<Value> {
@@ -28,13 +27,7 @@ pub fn run(device: DeviceSpec, sizes: &[(usize, usize)], steps: usize) -> Result
         let mut ac =
             ActorCritic::new(PixelAgent::Cip, &cfg.actor_critic, &cfg.cip, &wm.model.rssm, &action, 0, &device)?;
         let host = synthetic(b, t)?;
-        let batch = Batch {
-            obs: host.obs.to_device(&device)?,
-            prev_actions: host.prev_actions.to_device(&device)?,
-            rewards: host.rewards.to_device(&device)?,
-            cont: host.cont.to_device(&device)?,
-            first: host.first.to_device(&device)?,
-        };
+        let batch = host.to_device(&device)?;
         let mut noise = Noise::new(0);
         let (_, rollout) = wm.step(&batch, &mut noise)?;
         ac.update(&wm.model, &rollout, &batch.prev_actions, &mut noise)?;

@@ -26,13 +26,7 @@ type Computed = (BTreeMap<String, f32>, BTreeMap<String, Vec<f32>>);
 
 fn compute(host: &Batch, device: &Device) -> Result<Computed> {
     let learner = WorldModelLearner::new(&WorldModelConfig::default(), ACTION_DIM, false, 0, device)?;
-    let batch = Batch {
-        obs: host.obs.to_device(device)?,
-        prev_actions: host.prev_actions.to_device(device)?,
-        rewards: host.rewards.to_device(device)?,
-        cont: host.cont.to_device(device)?,
-        first: host.first.to_device(device)?,
-    };
+    let batch = host.to_device(device)?;
     let losses = learner.model.loss(&batch, &learner.estimators, &mut Noise::new(7))?;
     let grads = losses.model.backward()?;
     let mut out = BTreeMap::new();

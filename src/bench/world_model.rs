@@ -41,13 +41,7 @@ pub fn ours_ms(batch: usize, length: usize, steps: usize, device: &Device) -> Re
     let host = synthetic(batch, length)?;
     let mut noise = Noise::new(0);
     let mut step = || -> Result<()> {
-        let data = Batch {
-            obs: host.obs.to_device(device)?,
-            prev_actions: host.prev_actions.to_device(device)?,
-            rewards: host.rewards.to_device(device)?,
-            cont: host.cont.to_device(device)?,
-            first: host.first.to_device(device)?,
-        };
+        let data = host.to_device(device)?;
         learner.step(&data, &mut noise)?;
         Ok(())
     };

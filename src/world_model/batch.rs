@@ -1,7 +1,7 @@
 //! The world model's input: windows of consecutive frames with the actions and rewards
 //! around them (the sequence replay in `train` draws them).
 
-use candle_core::Tensor;
+use candle_core::{Device, Result, Tensor};
 
 /// A batch of windows, B sequences of T steps.
 #[derive(Debug)]
@@ -16,4 +16,17 @@ pub struct Batch {
     pub cont: Tensor,
     /// (B, T): 1 at an episode's first frame (no action or reward led there).
     pub first: Tensor,
+}
+
+impl Batch {
+    /// The batch on `device` (one transfer per tensor; the frames stay uint8).
+    pub fn to_device(&self, device: &Device) -> Result<Batch> {
+        Ok(Batch {
+            obs: self.obs.to_device(device)?,
+            prev_actions: self.prev_actions.to_device(device)?,
+            rewards: self.rewards.to_device(device)?,
+            cont: self.cont.to_device(device)?,
+            first: self.first.to_device(device)?,
+        })
+    }
 }
