@@ -3,8 +3,9 @@
 #   1. the CUDA 13.0 toolkit from PyPI's wheels (nvcc, cudart, nvrtc, cuBLAS, cuRAND, CCCL)
 #      into .venv-cuda/ (about 1.5 GB), every part pinned to 13.0.x: the H100 machine's driver
 #      (580) is CUDA 13.0, and PTX from a newer nvcc does not load there
-#   2. .cuda/: the unversioned .so links the linker looks for, and a link-only libcuda.so stub
-#      for machines without a driver (it is never on a run's library path)
+#   2. .cuda/lib: the CUDA libraries under the unversioned names the linker looks for and the
+#      versioned ones a run loads; .cuda/stub: a link-only libcuda.so for machines without a
+#      driver (it is never on a run's library path)
 #   3. `cargo build --release --features cuda` into target/cuda/ (the CPU build is untouched)
 # Usage: bash scripts/setup-cuda.sh [--check]   (--check: `cargo check`, as CI does)
 # Environment: CUDA_COMPUTE_CAP (default 90, the H100), PYTHON (the venv's interpreter).
@@ -39,7 +40,8 @@ CU=$SITE/nvidia/cu13
 # -- 2. links and the driver stub -------------------------------------------------------------
 mkdir -p .cuda/lib .cuda/stub
 for lib in "$CU"/lib/lib*.so.*; do
-  base=$(basename "$lib"); ln -sfn "$lib" ".cuda/lib/${base%%.so.*}.so"
+  # The unversioned name for the linker, the versioned one for the loader at run time.
+  base=$(basename "$lib"); ln -sfn "$lib" ".cuda/lib/${base%%.so.*}.so"; ln -sfn "$lib" ".cuda/lib/$base"
 done
 if [ ! -e .cuda/stub/libcuda.so ]; then
   # Every driver entry point cuda.h declares, under its plain and its versioned (_v2) names:
