@@ -296,10 +296,10 @@ impl Rssm {
 
     /// Every block's transition as one fused step, from the current weights.
     pub fn fused(&self) -> Result<Fused> {
-        let n = self.active.len();
+        let (n, device) = (self.active.len(), self.posterior_out.weight().device());
         let hidden = vec![self.transitions[0].input.weight().dim(0)?; n];
         let cols_in: Vec<usize> = self.stoch.iter().copied().chain([self.action_dim]).collect();
-        let input = assemble(&hidden, &cols_in, |j, k| {
+        let input = assemble(&hidden, &cols_in, device, |j, k| {
             let t = &self.transitions[j];
             let w = t.input.weight();
             if k == n {
@@ -311,17 +311,12 @@ impl Rssm {
         })?;
         let input_b = Tensor::cat(&self.transitions.iter().map(|t| bias(&t.input)).collect::<Result<Vec<_>>>()?, 0)?;
         let gru = self.fused_gru(&hidden)?;
-        let diagonal = |rows: &[usize], cols: &[usize], layer: &dyn Fn(&BlockTransition) -> &Linear| {
-            assemble(rows, cols, |j, k| Ok((j == k).then(|| layer(&self.transitions[j]).weight().clone())))
-        };
-        let prior_hidden = Linear::new(
-            diagonal(&hidden, &self.deter, &|t| &t.prior_hidden)?,
-            Some(Tensor::cat(&self.transitions.iter().map(|t| bias(&t.prior_hidden)).collect::<Result<Vec<_>>>()?, 0)?),
-        );
+        let prior_hidden: Vec<&Linear> = self.transitions.iter().map(|t| &t.prior_hidden).collect();
+        let prior_hidden = block_diagonal(&prior_hidden, &hidden, &self.deter, device)?;
         // Means of every block, then stds: each block's rows [mean; std] split in two halves.
         let halves: Vec<usize> = self.stoch.iter().chain(&self.stoch).copied().collect();
         let half = |i: usize| (i / n, i % n);
-        let out_w = assemble(&halves, &hidden, |i, k| {
+        let out_w = assemble(&halves, &hidden, device, |i, k| {
             let (h, j) = half(i);
             (j == k)
                 .then(|| self.transitions[j].prior_out.weight().narrow(0, h * self.stoch[j], self.stoch[j]))
@@ -346,12 +341,12 @@ impl Rssm {
 
     /// The blocks' GRU cells as one cell over [x of every block, h of every block].
     fn fused_gru(&self, hidden: &[usize]) -> Result<GruCell> {
-        let n = self.active.len();
+        let (n, device) = (self.active.len(), self.posterior_out.weight().device());
         let cells: Vec<[&Linear; 3]> = self.transitions.iter().map(|t| t.gru.layers()).collect();
         // The gates: r rows of every block, then u rows; block j's gate rows read x_j and h_j.
         let gate_rows: Vec<usize> = self.deter.iter().chain(&self.deter).copied().collect();
         let gate_cols: Vec<usize> = hidden.iter().chain(&self.deter).copied().collect();
-        let gates = assemble(&gate_rows, &gate_cols, |i, k| {
+        let gates = assemble(&gate_rows, &gate_cols, device, |i, k| {
             let (gate, j) = (i / n, i % n);
             let rows = cells[j][0].weight().narrow(0, gate * self.deter[j], self.deter[j])?;
             Ok(match (k < n, k % n == j) {
@@ -363,15 +358,11 @@ impl Rssm {
         let gates_b = (0..2 * n)
             .map(|i| bias(cells[i % n][0])?.narrow(0, (i / n) * self.deter[i % n], self.deter[i % n]))
             .collect::<Result<Vec<_>>>()?;
-        let diagonal = |cols: &[usize], which: usize| -> Result<Linear> {
-            let w = assemble(&self.deter, cols, |j, k| Ok((j == k).then(|| cells[j][which].weight().clone())))?;
-            let b = Tensor::cat(&cells.iter().map(|c| bias(c[which])).collect::<Result<Vec<_>>>()?, 0)?;
-            Ok(Linear::new(w, Some(b)))
-        };
+        let layers = |which: usize| cells.iter().map(|c| c[which]).collect::<Vec<_>>();
         Ok(GruCell::from_layers(
             Linear::new(gates, Some(Tensor::cat(&gates_b, 0)?)),
-            diagonal(hidden, 1)?,
-            diagonal(&self.deter, 2)?,
+            block_diagonal(&layers(1), &self.deter, hidden, device)?,
+            block_diagonal(&layers(2), &self.deter, &self.deter, device)?,
         ))
     }
 }
@@ -428,28 +419,33 @@ fn bias(l: &Linear) -> Result<Tensor> {
 
 /// The matrix whose block (i, k), of `rows[i]` x `cols[k]`, is `part(i, k)`, or constant
 /// zeros where that is None (a read the transition table forbids).
-fn assemble(rows: &[usize], cols: &[usize], part: impl Fn(usize, usize) -> Result<Option<Tensor>>) -> Result<Tensor> {
-    let mut device = None;
-    let mut grid = Vec::with_capacity(rows.len());
-    for i in 0..rows.len() {
-        let row: Vec<Option<Tensor>> = (0..cols.len()).map(|k| part(i, k)).collect::<Result<_>>()?;
-        device = device.or_else(|| row.iter().flatten().next().map(|t| t.device().clone()));
-        grid.push(row);
-    }
-    let device = device.ok_or_else(|| candle_core::Error::Msg("an all-zero transition matrix".into()))?;
-    let rows = grid
-        .into_iter()
-        .zip(rows)
-        .map(|(row, &r)| {
-            let parts = row
-                .into_iter()
-                .zip(cols)
-                .map(|(p, &c)| p.map_or_else(|| Tensor::zeros((r, c), candle_core::DType::F32, &device), Ok))
+fn assemble(
+    rows: &[usize],
+    cols: &[usize],
+    device: &candle_core::Device,
+    part: impl Fn(usize, usize) -> Result<Option<Tensor>>,
+) -> Result<Tensor> {
+    let rows = rows
+        .iter()
+        .enumerate()
+        .map(|(i, &r)| {
+            let parts = cols
+                .iter()
+                .enumerate()
+                .map(|(k, &c)| part(i, k)?.map_or_else(|| Tensor::zeros((r, c), candle_core::DType::F32, device), Ok))
                 .collect::<Result<Vec<_>>>()?;
             Tensor::cat(&parts, 1)
         })
         .collect::<Result<Vec<_>>>()?;
     Tensor::cat(&rows, 0)
+}
+
+/// One layer from one per block, block-diagonal: block j's outputs (`rows[j]`) read only its
+/// inputs (`cols[j]`).
+fn block_diagonal(layers: &[&Linear], rows: &[usize], cols: &[usize], device: &candle_core::Device) -> Result<Linear> {
+    let w = assemble(rows, cols, device, |j, k| Ok((j == k).then(|| layers[j].weight().clone())))?;
+    let b = Tensor::cat(&layers.iter().map(|l| bias(l)).collect::<Result<Vec<_>>>()?, 0)?;
+    Ok(Linear::new(w, Some(b)))
 }
 
 /// Per-block diagonal Gaussians from raw head outputs laid out as [every mean, every std].
