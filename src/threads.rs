@@ -21,6 +21,9 @@
 //!   world-model update at 16x50 took 3553 ms with serial products against 3174 ms with
 //!   both cores).
 //!
+//! - Pixel mode runs on candle's thread count, the physical cores, which it also gives to
+//!   rayon's pool (so the custom conv ops and candle's products split work alike).
+//!
 //! Setting `CANDLE_NUM_THREADS` or `RAYON_NUM_THREADS` yourself overrides these choices;
 //! `RAYON_NUM_THREADS=1` keeps state mode on one thread altogether, which `cip sweep` sets
 //! for its runs where it runs more of them at a time than half the cores.
@@ -46,12 +49,16 @@ pub fn configure(serial: bool) {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
-    if !serial {
-        return;
-    }
     let asked = std::env::var("RAYON_NUM_THREADS").ok().and_then(|n| n.parse::<usize>().ok());
     if asked.is_none() {
-        unsafe { std::env::set_var("RAYON_NUM_THREADS", "1") };
+        // candle asks for its thread count on every matrix product and, without this
+        // variable, counts the physical cores by parsing /proc/cpuinfo each time: 2% of a
+        // 16x50 world-model update. Its count, fixed once, is also rayon's.
+        let threads = if serial { 1 } else { candle_core::utils::get_num_threads() };
+        unsafe { std::env::set_var("RAYON_NUM_THREADS", threads.to_string()) };
+    }
+    if !serial {
+        return;
     }
     let pair = (asked.unwrap_or_else(cores) > 1)
         .then(|| Some((Fork::new(), ThreadPoolBuilder::new().num_threads(2).build().ok()?)))
