@@ -94,37 +94,121 @@ impl Geometry {
     }
 }
 
-/// The output columns `lo..hi` whose input column `ox * stride + tap - pad` lies inside [0, w).
-fn valid_range(tap: usize, pad: usize, stride: usize, w: usize, ow: usize) -> (usize, usize) {
-    let lo = pad.saturating_sub(tap).div_ceil(stride);
-    let hi = if w + pad > tap { ((w - 1 + pad - tap) / stride + 1).min(ow) } else { 0 };
-    (lo.min(hi), hi)
+/// A big plane (H, W) split into its stride x stride polyphase parts: part (py, px) holds the
+/// pixels (y, x) with y % s = py and x % s = px, at (y / s, x / s). Each part is laid out as a
+/// (ceil(H / s), ceil(W / s)) grid, of which its own pixels fill the top left. A kernel tap
+/// meets the pixels of one part only, at unit stride, so im2col and col2im move contiguous
+/// runs instead of strided ones (at stride 1 the one part is the plane itself).
+#[derive(Clone, Copy)]
+struct Phases {
+    s: usize,
+    h: usize,
+    w: usize,
+    rows: usize,
+    cols: usize,
+}
+
+/// Where one kernel tap reads: its part's offset in [`Phases`] storage, the part's own rows
+/// and columns, and the shift from an output position to the part's row (column).
+struct Tap {
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    row_shift: isize,
+    col_shift: isize,
+}
+
+impl Phases {
+    fn of(g: &Geometry) -> Self {
+        let s = g.stride;
+        Phases { s, h: g.h, w: g.w, rows: g.h.div_ceil(s), cols: g.w.div_ceil(s) }
+    }
+
+    fn len(&self) -> usize {
+        self.s * self.s * self.rows * self.cols
+    }
+
+    /// Tap (ki, kj) with padding `pad`: output (oy, ox) reads input (oy s + ki - pad, ox s +
+    /// kj - pad), which is (oy + row_shift, ox + col_shift) of part ((ki - pad) mod s, ...).
+    fn tap(&self, ki: usize, kj: usize, pad: usize) -> Tap {
+        let s = self.s as isize;
+        let (dy, dx) = (ki as isize - pad as isize, kj as isize - pad as isize);
+        let (py, px) = (dy.rem_euclid(s) as usize, dx.rem_euclid(s) as usize);
+        Tap {
+            offset: (py * self.s + px) * self.rows * self.cols,
+            rows: self.h.saturating_sub(py).div_ceil(self.s),
+            cols: self.w.saturating_sub(px).div_ceil(self.s),
+            row_shift: dy.div_euclid(s),
+            col_shift: dx.div_euclid(s),
+        }
+    }
+
+    /// Scatter `plane` into its parts.
+    fn split(&self, plane: &[f32], parts: &mut [f32]) {
+        for (y, row) in plane.chunks_exact(self.w).enumerate() {
+            for px in 0..self.s.min(self.w) {
+                let base = ((y % self.s) * self.s + px) * self.rows * self.cols + (y / self.s) * self.cols;
+                let dst = &mut parts[base..][..self.cols];
+                dst.iter_mut().zip(row[px..].iter().step_by(self.s)).for_each(|(d, &v)| *d = v);
+            }
+        }
+    }
+
+    /// Gather the parts back into `plane`: the inverse of [`Phases::split`].
+    fn merge(&self, parts: &[f32], plane: &mut [f32]) {
+        for (y, row) in plane.chunks_exact_mut(self.w).enumerate() {
+            for px in 0..self.s.min(self.w) {
+                let base = ((y % self.s) * self.s + px) * self.rows * self.cols + (y / self.s) * self.cols;
+                let src = &parts[base..][..self.cols];
+                row[px..].iter_mut().step_by(self.s).zip(src).for_each(|(d, &v)| *d = v);
+            }
+        }
+    }
+}
+
+impl Tap {
+    /// The output columns lo..hi whose input lies inside the image, and the part column of lo.
+    fn valid_columns(&self, ow: usize) -> (usize, usize, usize) {
+        let lo = (-self.col_shift).max(0) as usize;
+        let hi = (self.cols as isize - self.col_shift).clamp(0, ow as isize) as usize;
+        let lo = lo.min(hi);
+        (lo, hi, (lo as isize + self.col_shift) as usize)
+    }
+
+    /// The part row that output row `oy` reads, if inside the image.
+    fn row(&self, oy: usize) -> Option<usize> {
+        let r = oy as isize + self.row_shift;
+        (0..self.rows as isize).contains(&r).then_some(r as usize)
+    }
 }
 
 /// Unfold one big image (C_big, H, W) into columns: row r = (c, ki, kj) of the result holds
 /// the OH * OW input pixels that kernel tap meets, written at `col[r * row_stride..]`.
-fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize) {
-    let (s, pad) = (g.stride, g.pad);
+/// `parts` is scratch for one channel's [`Phases`].
+fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize, parts: &mut [f32]) {
+    let ph = Phases::of(g);
     for c in 0..g.c_big {
         let plane = &big[c * g.big_len()..(c + 1) * g.big_len()];
+        let parts: &[f32] = match g.stride {
+            1 => plane,
+            _ => {
+                ph.split(plane, parts);
+                parts
+            }
+        };
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &mut col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
-                let (lo, hi) = valid_range(kj, pad, s, g.w, g.ow);
+                let tap = ph.tap(ki, kj, g.pad);
+                let (lo, hi, first) = tap.valid_columns(g.ow);
                 for (oy, out) in row.chunks_exact_mut(g.ow).enumerate() {
-                    let iy = oy * s + ki;
-                    if iy < pad || iy - pad >= g.h || lo == hi {
+                    let Some(r) = tap.row(oy).filter(|_| lo < hi) else {
                         out.fill(0.0);
                         continue;
-                    }
+                    };
                     out[..lo].fill(0.0);
                     out[hi..].fill(0.0);
-                    let src = &plane[(iy - pad) * g.w + lo * s + kj - pad..];
-                    if s == 1 {
-                        out[lo..hi].copy_from_slice(&src[..hi - lo]);
-                    } else {
-                        out[lo..hi].iter_mut().zip(src.iter().step_by(s)).for_each(|(o, &v)| *o = v);
-                    }
+                    out[lo..hi].copy_from_slice(&parts[tap.offset + r * ph.cols + first..][..hi - lo]);
                 }
             }
         }
@@ -132,25 +216,28 @@ fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize) {
 }
 
 /// Fold columns (laid out as [`im2col`] writes them) back onto a big image, adding
-/// overlapping contributions: the adjoint of im2col.
-fn col2im(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32]) {
-    let (s, pad) = (g.stride, g.pad);
-    big.fill(0.0);
+/// overlapping contributions: the adjoint of im2col. Each pixel sums its contributions in
+/// tap order, starting from zero. `parts` is scratch for one channel's [`Phases`].
+fn col2im(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32], parts: &mut [f32]) {
+    let ph = Phases::of(g);
     for c in 0..g.c_big {
-        let plane = &mut big[c * g.big_len()..(c + 1) * g.big_len()];
+        let plane = c * g.big_len()..(c + 1) * g.big_len();
+        let acc: &mut [f32] = if g.stride == 1 { &mut big[plane.clone()] } else { &mut *parts };
+        acc.fill(0.0);
         for ki in 0..g.kh {
             for kj in 0..g.kw {
                 let row = &col[((c * g.kh + ki) * g.kw + kj) * row_stride..][..g.small_len()];
-                let (lo, hi) = valid_range(kj, pad, s, g.w, g.ow);
+                let tap = ph.tap(ki, kj, g.pad);
+                let (lo, hi, first) = tap.valid_columns(g.ow);
                 for (oy, src) in row.chunks_exact(g.ow).enumerate() {
-                    let iy = oy * s + ki;
-                    if iy < pad || iy - pad >= g.h || lo == hi {
-                        continue;
-                    }
-                    let dst = &mut plane[(iy - pad) * g.w + lo * s + kj - pad..];
-                    dst.iter_mut().step_by(s).zip(&src[lo..hi]).for_each(|(d, &v)| *d += v);
+                    let Some(r) = tap.row(oy).filter(|_| lo < hi) else { continue };
+                    let dst = &mut acc[tap.offset + r * ph.cols + first..][..hi - lo];
+                    dst.iter_mut().zip(&src[lo..hi]).for_each(|(d, &v)| *d += v);
                 }
             }
+        }
+        if g.stride > 1 {
+            ph.merge(parts, &mut big[plane]);
         }
     }
 }
@@ -227,11 +314,12 @@ fn plan(g: &Geometry) -> Plan {
     Plan { tasks: g.batch.div_ceil(per_task), per_task, group, par }
 }
 
-/// Buffers of one task, reused by its groups: big-image columns (K x cols) and small images
-/// laid out channel-major (C_small x cols).
+/// Buffers of one task, reused by its groups: big-image columns (K x cols), small images
+/// laid out channel-major (C_small x cols), and one big channel's [`Phases`].
 struct Scratch {
     col: Vec<f32>,
     small: Vec<f32>,
+    parts: Vec<f32>,
 }
 
 impl Plan {
@@ -247,7 +335,12 @@ impl Plan {
             .into_par_iter()
             .map(|t| {
                 let cols = self.group * g.small_len();
-                let mut scratch = Scratch { col: vec![0f32; g.col_rows() * cols], small: vec![0f32; g.c_small * cols] };
+                let parts = if g.stride > 1 { Phases::of(g).len() } else { 0 };
+                let mut scratch = Scratch {
+                    col: vec![0f32; g.col_rows() * cols],
+                    small: vec![0f32; g.c_small * cols],
+                    parts: vec![0f32; parts],
+                };
                 let mut state = init();
                 let end = ((t + 1) * self.per_task).min(g.batch);
                 for first in (t * self.per_task..end).step_by(self.group) {
@@ -289,10 +382,10 @@ fn transpose_blocks(src: &[f32], rows: usize, cols: usize, len: usize, dst: &mut
 
 impl Geometry {
     /// The columns of samples first..first+count of `big`, side by side: (K, count * N).
-    fn columns<'s>(&self, big: &[f32], first: usize, count: usize, col: &'s mut [f32]) -> &'s [f32] {
+    fn columns<'s>(&self, big: &[f32], first: usize, count: usize, col: &'s mut [f32], parts: &mut [f32]) -> &'s [f32] {
         let (cols, len) = (count * self.small_len(), self.c_big * self.big_len());
         for j in 0..count {
-            im2col(self, &big[(first + j) * len..][..len], &mut col[j * self.small_len()..], cols);
+            im2col(self, &big[(first + j) * len..][..len], &mut col[j * self.small_len()..], cols, parts);
         }
         &col[..self.col_rows() * cols]
     }
@@ -324,7 +417,7 @@ pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
     let mut small = vec![0f32; g.batch * cs * n];
     let out = Out::new(&mut small);
     p.run(g, Vec::new, |prod: &mut Vec<f32>, s, first, count| {
-        let cols = g.columns(big, first, count, &mut s.col);
+        let cols = g.columns(big, first, count, &mut s.col, &mut s.parts);
         prod.resize(cs * count * n, 0.0);
         matmul(prod, false, Mat::of(wm, cs, g.col_rows()), false, Mat::of(cols, g.col_rows(), count * n), false, p.par);
         // SAFETY: samples first..first+count belong to this group alone.
@@ -352,7 +445,7 @@ pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
             for j in 0..count {
                 // SAFETY: sample first + j belongs to this group alone.
                 let dst = unsafe { out.slice((first + j) * big_len, big_len) };
-                col2im(g, &col[j * g.small_len()..], cols, dst);
+                col2im(g, &col[j * g.small_len()..], cols, dst, &mut s.parts);
                 epilogue(dst, g.big_len(), bias, act);
             }
         },
@@ -388,7 +481,7 @@ fn backward(g: &Geometry, big: &[f32], small: &[f32], wm: &[f32], want: ImageGra
         || (vec![0f32; g.weight_len()], Vec::new(), false),
         |(acc, prod, started), s, first, count| {
             let cols = count * n;
-            let col = g.columns(big, first, count, &mut s.col);
+            let col = g.columns(big, first, count, &mut s.col, &mut s.parts);
             let sm = g.channel_major(small, first, count, &mut s.small);
             matmul(acc, *started, Mat::of(sm, cs, cols), false, Mat::of(col, k, cols), true, p.par);
             *started = true;
@@ -406,7 +499,8 @@ fn backward(g: &Geometry, big: &[f32], small: &[f32], wm: &[f32], want: ImageGra
                     matmul(prod, false, Mat::of(wm, cs, k), true, Mat::of(sm, cs, cols), false, p.par);
                     for j in 0..count {
                         // SAFETY: sample first + j belongs to this group alone.
-                        col2im(g, &prod[j * n..], cols, unsafe { out.slice((first + j) * big_len, big_len) });
+                        let dst = unsafe { out.slice((first + j) * big_len, big_len) };
+                        col2im(g, &prod[j * n..], cols, dst, &mut s.parts);
                     }
                 }
             }
