@@ -12,7 +12,7 @@
 #
 # On the GPU it runs `cip bench parity` (the world-model loss and every gradient against the
 # CPU), `cip bench rssm` (block by block against fused), `cip bench world-model --peer`
-# (against PyTorch CUDA eager on the same card) and `cip bench actor-critic`, and prints a
+# (against PyTorch CUDA eager on the same card) and `cip bench actor-critic --peer`, and prints a
 # table last, with the GPU's peak memory. Not yet: a paper-scale `cip train` there, which needs an env bridge that does
 # not embed this machine's Python (see docs/gpu.md).
 set -euo pipefail
@@ -81,7 +81,7 @@ status=0
 timeout 120 "$RUN/cip" bench parity --device cuda --size 4x10 | tee "$OUT/parity.txt" || status=1
 timeout 120 "$RUN/cip" bench rssm --device cuda | tee "$OUT/rssm.txt" || status=1
 timeout 240 "$RUN/cip" bench world-model --device cuda --peer --steps 5 --rounds 2 | tee "$OUT/world_model.txt" || status=1
-timeout 60 "$RUN/cip" bench actor-critic --device cuda --steps 3 | tee "$OUT/actor_critic.txt" || status=1
+timeout 90 "$RUN/cip" bench actor-critic --device cuda --peer --steps 3 | tee "$OUT/actor_critic.txt" || status=1
 kill $WATCH 2>/dev/null || true
 peak=$(sort -n "$OUT/memory.csv" | tail -1)
 echo
@@ -96,7 +96,7 @@ for size in 16x50 50x50; do
   echo "| world-model update $size: ours / PyTorch ms (ratio) | $(grep "^$size " "$OUT/world_model.txt" | awk '{print $2 " / " $3 " (" $4 ")"}') |"
 done
 for size in 16x50 50x50; do
-  echo "| actor-critic update $size (H = 15 from every state): ms | $(grep "^$size " "$OUT/actor_critic.txt" | awk '{print $2}') |"
+  echo "| actor-critic update $size (H = 15 from every state): ours / PyTorch ms (ratio) | $(grep "^$size " "$OUT/actor_critic.txt" | awk '{print $2 " / " $3 " (" $4 ")"}') |"
 done
 echo "| peak GPU memory | ${peak:-?} MiB |"
 exit $status

@@ -18,7 +18,7 @@ use std::process::Command;
 use std::time::Instant;
 
 use clap::Subcommand;
-use serde_json::Value;
+use serde_json::{json, Value};
 
 use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::env::venv;
@@ -77,13 +77,18 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
     },
-    /// One CIP actor-critic update (imagination from every posterior state, H = 15).
+    /// One CIP actor-critic update (imagination from every posterior state, H = 15; ours, PyTorch).
     ActorCritic {
-        /// cpu, cuda or cuda:N.
+        /// Also run the PyTorch mirror (bench/actor_critic.py; see scripts/setup-bench.sh).
+        #[arg(long)]
+        peer: bool,
+        /// cpu, cuda or cuda:N (both sides run there).
         #[arg(long, default_value = "cpu")]
         device: DeviceSpec,
         #[arg(long, default_value_t = 2)]
         steps: usize,
+        #[arg(long, default_value_t = 1)]
+        rounds: usize,
         /// Batch sizes as BxT, e.g. 16x50.
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
@@ -194,9 +199,9 @@ pub fn run(what: BenchCommand) -> Result<String> {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
             world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
         }
-        BenchCommand::ActorCritic { device, steps, sizes } => {
+        BenchCommand::ActorCritic { peer, device, steps, rounds, sizes } => {
             let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
-            actor_critic::run(device, &sizes, steps)?.to_string()
+            actor_critic::run(device, &sizes, (steps, rounds), peer)?.to_string()
         }
         BenchCommand::Parity { device, size } => {
             let (b, t) = parse_size("--size", &size)?;
@@ -259,6 +264,40 @@ pub fn peer_flags(pairs: &[(&str, String)], cip: bool) -> Vec<String> {
         args.push("--cip".into());
     }
     args
+}
+
+/// Ours against a PyTorch mirror `script` at each batch B x T, on `device`: the best of
+/// `rounds` alternating rounds of each (`ours(b, t)` gives one round's ms per update), printed
+/// as a table and returned as JSON rows. Without `peer` only ours runs.
+pub fn against_peer(
+    script: &str,
+    sizes: &[(usize, usize)],
+    (steps, rounds): (usize, usize),
+    peer: bool,
+    device: DeviceSpec,
+    mut ours: impl FnMut(usize, usize) -> Result<f64>,
+) -> Result<Vec<Value>> {
+    let threads = rayon::current_num_threads();
+    println!("{:<8} {:>12} {:>12} {:>8}", "batch", "ours ms", "torch ms", "ratio");
+    let mut rows = Vec::new();
+    for &(b, t) in sizes {
+        let flags = [("--batch", b), ("--length", t), ("--steps", steps), ("--threads", threads)];
+        let mut args = peer_flags(&flags.map(|(k, v)| (k, v.to_string())), false);
+        args.extend(["--device".to_string(), device.to_string()]);
+        let (mut best, mut torch) = (f64::MAX, None::<f64>);
+        for _ in 0..rounds.max(1) {
+            best = best.min(ours(b, t)?);
+            if peer {
+                let ms = peer_ms(script, &args)?;
+                torch = Some(torch.map_or(ms, |prev| prev.min(ms)));
+            }
+        }
+        let ratio = torch.map(|t| best / t);
+        let fmt = |v: Option<f64>, p: usize| v.map(|v| format!("{v:.p$}")).unwrap_or_else(|| "-".into());
+        println!("{:<8} {best:>12.1} {:>12} {:>8}", format!("{b}x{t}"), fmt(torch, 1), fmt(ratio, 3));
+        rows.push(json!({"size": format!("{b}x{t}"), "ours_ms": best, "torch_ms": torch, "ratio": ratio}));
+    }
+    Ok(rows)
 }
 
 /// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.

@@ -9,7 +9,7 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
-use super::peer_ms;
+use super::against_peer;
 use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::error::Result;
 use ifactor_cip::nn::noise::Noise;
@@ -57,36 +57,9 @@ pub fn ours_ms(batch: usize, length: usize, steps: usize, device: &Device) -> Re
 
 pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool, device: DeviceSpec) -> Result<Value> {
     let (spec, device) = (device, device.open()?);
+    let rows =
+        against_peer("bench/world_model.py", sizes, (steps, rounds), peer, spec, |b, t| ours_ms(b, t, steps, &device))?;
     let threads = rayon::current_num_threads();
-    let mut rows = Vec::new();
-    println!("{:<8} {:>12} {:>12} {:>8}", "batch", "ours ms", "torch ms", "ratio");
-    for &(b, t) in sizes {
-        let args = [
-            "--batch",
-            &b.to_string(),
-            "--length",
-            &t.to_string(),
-            "--steps",
-            &steps.to_string(),
-            "--threads",
-            &threads.to_string(),
-            "--device",
-            &spec.to_string(),
-        ]
-        .map(String::from);
-        let (mut ours, mut torch) = (f64::MAX, None::<f64>);
-        for _ in 0..rounds.max(1) {
-            ours = ours.min(ours_ms(b, t, steps, &device)?);
-            if peer {
-                let ms = peer_ms("bench/world_model.py", &args)?;
-                torch = Some(torch.map_or(ms, |best| best.min(ms)));
-            }
-        }
-        let ratio = torch.map(|t| ours / t);
-        let fmt = |v: Option<f64>, p: usize| v.map(|v| format!("{v:.p$}")).unwrap_or_else(|| "-".into());
-        println!("{:<8} {ours:>12.1} {:>12} {:>8}", format!("{b}x{t}"), fmt(torch, 1), fmt(ratio, 3));
-        rows.push(json!({"size": format!("{b}x{t}"), "ours_ms": ours, "torch_ms": torch, "ratio": ratio}));
-    }
     Ok(
         json!({"bench": "world-model", "device": spec.to_string(), "threads": threads, "steps": steps, "rounds": rounds, "sizes": rows}),
     )
