@@ -14,7 +14,8 @@
 //! 4. The actor maximises the returns: by backpropagation through the dynamics
 //!    (tanh-Normal, or straight-through), or by REINFORCE with the value as baseline (the
 //!    advantages standardised over the batch). Both add an entropy bonus. The value
-//!    regresses on the returns.
+//!    regresses on the returns. The rollout reads frozen copies of the world model, the
+//!    slow value and q: their weights get no gradient from the actor's step.
 //! 5. `cip`: the inverse model q is fitted by maximum likelihood on real posterior
 //!    transitions, with the same swap applied to s_t and s_t+1 of a transition
 //!    (`cip.inverse_updates` Adam steps).
@@ -37,6 +38,7 @@ use crate::nn::noise::Noise;
 use crate::nn::optim::{clipped_step, Adam, AdamConfig};
 use crate::nn::params::Params;
 use crate::nn::scalars::Scalars;
+use crate::nn::Mlp;
 use crate::world_model::config::{Block, REWARD_RELEVANT};
 use crate::world_model::model::{step_actions, WorldModel};
 use crate::world_model::rssm::{Rollout, Rssm, State};
@@ -185,7 +187,11 @@ impl ActorCritic {
             rewards: Vec::new(),
             cont: Vec::new(),
         };
-        let step = rssm.transition()?;
+        // The actor's gradient flows through the dynamics and the heads to their inputs;
+        // the world model's weights get none.
+        let dynamics = rssm.frozen();
+        let step = dynamics.transition()?;
+        let (reward, cont) = (wm.reward.frozen(), wm.cont.as_ref().map(Mlp::frozen));
         for _ in 0..horizon {
             let state = out.states.last().expect("start state");
             let feature = self.feature(rssm, state)?;
@@ -193,8 +199,8 @@ impl ActorCritic {
             let action = if through { sample.action.clone() } else { sample.action.detach() };
             let next = step.imagine(state, &action, noise)?;
             let sr = rssm.feature_sr(&next)?;
-            out.rewards.push(wm.reward.forward(&sr)?.squeeze(1)?);
-            out.cont.push(match &wm.cont {
+            out.rewards.push(reward.forward(&sr)?.squeeze(1)?);
+            out.cont.push(match &cont {
                 Some(head) => crate::nn::sigmoid(&head.forward(&sr)?.squeeze(1)?)?,
                 None => out.rewards[0].ones_like()?,
             });
@@ -213,6 +219,8 @@ impl ActorCritic {
     /// -log pi(a_t), whose reparameterised gradient is the entropy's.
     fn empowerment(&self, rssm: &Rssm, traj: &Imagined) -> Result<Option<Vec<Tensor>>> {
         let (Some(q), Some(cip)) = (&self.inverse, &self.cip) else { return Ok(None) };
+        // q is fitted on real transitions alone ([`ActorCritic::fit_inverse`]).
+        let q = q.frozen();
         let f = |s: &State| -> Result<Tensor> { Ok(rssm.feature_ar(s)?) };
         (0..traj.samples.len())
             .map(|t| {

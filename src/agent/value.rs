@@ -29,9 +29,10 @@ impl Value {
         self.net.forward(x)?.squeeze(1)
     }
 
-    /// The slow target v'(s), shape (N,).
+    /// The slow target v'(s), shape (N,). Gradients reach x, never the target's weights
+    /// (it moves by [`Value::move_target`] alone).
     pub fn slow(&self, x: &Tensor) -> Result<Tensor> {
-        self.target.forward(x)?.squeeze(1)
+        self.target.frozen().forward(x)?.squeeze(1)
     }
 
     /// target <- (1 - fraction) target + fraction online.

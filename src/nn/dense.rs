@@ -42,6 +42,66 @@ pub fn dense(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Option<Act>) -> Re
     y.reshape([lead, vec![o]].concat())
 }
 
+/// x W^T + b as `candle_nn::Linear` computes it, for x (N, I). Where W tracks no gradient (a
+/// frozen copy, [`super::frozen_linear`]) the product is one op whose backward returns dx
+/// alone: the same product and the same dx as candle's, whose matmul computes dW even for
+/// a constant W (the actor's step through the dynamics had spent a tenth of its time there).
+pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
+    let w = l.weight();
+    if w.track_op() || x.rank() != 2 {
+        return candle_core::Module::forward(l, x);
+    }
+    let y = x.apply_op2(&w.t()?, ConstRhs)?;
+    match l.bias() {
+        Some(b) => y.broadcast_add(b),
+        None => Ok(y),
+    }
+}
+
+/// lhs (M, K) . rhs (K, N) by candle's storage product, with a gradient for lhs only.
+struct ConstRhs;
+
+impl ConstRhs {
+    fn dims(l1: &Layout, l2: &Layout) -> Result<(usize, usize, usize, usize)> {
+        let ((m, k), n) = (l1.shape().dims2()?, l2.shape().dims2()?.1);
+        Ok((1, m, n, k))
+    }
+}
+
+impl CustomOp2 for ConstRhs {
+    fn name(&self) -> &'static str {
+        "matmul-const-rhs"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (b, m, n, k) = Self::dims(l1, l2)?;
+        Ok((s1.matmul(s2, (b, m, n, k), l1, l2)?, Shape::from((m, n))))
+    }
+
+    #[cfg(feature = "cuda")]
+    fn cuda_fwd(
+        &self,
+        s1: &candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<(candle_core::CudaStorage, Shape)> {
+        let (b, m, n, k) = Self::dims(l1, l2)?;
+        Ok((s1.matmul(s2, (b, m, n, k), l1, l2)?, Shape::from((m, n))))
+    }
+
+    fn bwd(
+        &self,
+        _lhs: &Tensor,
+        rhs: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // As candle's matmul backward forms its lhs gradient.
+        Ok((Some(grad.matmul(&rhs.t()?)?), None))
+    }
+}
+
 /// The same layer from candle's ops (and the reference the tests compare with).
 pub fn candle(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Option<Act>) -> Result<Tensor> {
     let y = candle_nn::Linear::new(w.clone(), b.cloned());
@@ -277,6 +337,28 @@ mod tests {
                 assert_eq!(round_half_away(y).to_bits(), y.round().to_bits(), "{y}");
             }
         }
+    }
+
+    #[test]
+    fn a_frozen_layer_computes_candles_output_and_input_gradient_bit_for_bit() {
+        let mut noise = Noise::new(9);
+        let w = Var::from_tensor(&noise.normal(&(7, 13).into(), &Device::Cpu).unwrap()).unwrap();
+        let b = Var::from_tensor(&noise.normal(&7.into(), &Device::Cpu).unwrap()).unwrap();
+        let x = Var::from_tensor(&noise.normal(&(33, 13).into(), &Device::Cpu).unwrap()).unwrap();
+        let live = candle_nn::Linear::new(w.as_tensor().clone(), Some(b.as_tensor().clone()));
+        let frozen = crate::nn::frozen_linear(&live);
+        let (y_live, y_frozen) = (linear(&live, &x).unwrap(), linear(&frozen, &x).unwrap());
+        let bits = |t: &Tensor| {
+            t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        };
+        assert_eq!(bits(&y_live), bits(&y_frozen));
+        let (g_live, g_frozen) = (
+            y_live.sqr().unwrap().sum_all().unwrap().backward().unwrap(),
+            y_frozen.sqr().unwrap().sum_all().unwrap().backward().unwrap(),
+        );
+        assert_eq!(bits(g_live.get(&x).unwrap()), bits(g_frozen.get(&x).unwrap()));
+        assert!(g_live.get(&w).is_some() && g_frozen.get(&w).is_none(), "only the live layer's weight gets a gradient");
+        assert!(g_frozen.get(&b).is_none());
     }
 
     #[test]

@@ -13,6 +13,8 @@ pub mod store;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
+use dense::linear;
+
 /// Activations between MLP layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -71,9 +73,7 @@ impl Mlp {
     /// The same network with detached weights: gradients reach its input, not its
     /// parameters (an actor's step through a critic need not compute the critic's).
     pub fn frozen(&self) -> Mlp {
-        let layers =
-            self.layers.iter().map(|l| Linear::new(l.weight().detach(), l.bias().map(|b| b.detach()))).collect();
-        Mlp { layers, act: self.act }
+        Mlp { layers: self.layers.iter().map(frozen_linear).collect(), act: self.act }
     }
 }
 
@@ -85,6 +85,11 @@ impl Module for Mlp {
             crate::nn::dense::dense(&h, l.weight(), l.bias(), (i < last).then_some(self.act))
         })
     }
+}
+
+/// The same layer with detached weights: gradients reach its input, not its parameters.
+pub fn frozen_linear(l: &Linear) -> Linear {
+    Linear::new(l.weight().detach(), l.bias().map(Tensor::detach))
 }
 
 /// A GRU cell (Cho et al. 2014): r, u = sigmoid(W [x, h]), n = tanh(W_n x + r * U_n h),
@@ -123,11 +128,17 @@ impl GruCell {
         self.hidden
     }
 
+    /// The same cell with detached weights ([`frozen_linear`]).
+    pub fn frozen(&self) -> GruCell {
+        let [gates, input_n, hidden_n] = self.layers().map(frozen_linear);
+        GruCell { gates, input_n, hidden_n, hidden: self.hidden }
+    }
+
     pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
-        let gates = sigmoid(&self.gates.forward(&Tensor::cat(&[x, h], D::Minus1)?)?)?;
+        let gates = sigmoid(&linear(&self.gates, &Tensor::cat(&[x, h], D::Minus1)?)?)?;
         let r = gates.narrow(D::Minus1, 0, self.hidden)?;
         let u = gates.narrow(D::Minus1, self.hidden, self.hidden)?;
-        let n = (self.input_n.forward(x)? + (r * self.hidden_n.forward(h)?)?)?.tanh()?;
+        let n = (linear(&self.input_n, x)? + (r * linear(&self.hidden_n, h)?)?)?.tanh()?;
         ((u.ones_like()? - &u)? * n)? + (u * h)?
     }
 }

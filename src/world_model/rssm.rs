@@ -24,9 +24,9 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use super::config::{Block, WorldModelConfig, REWARD_RELEVANT};
-use crate::nn::dense::dense;
+use crate::nn::dense::{dense, linear};
 use crate::nn::noise::Noise;
-use crate::nn::{softplus, Act, GruCell};
+use crate::nn::{frozen_linear, softplus, Act, GruCell};
 
 /// The blocks whose z block `b`'s transition reads, and whether it reads the action (the
 /// table above).
@@ -115,15 +115,26 @@ struct BlockTransition {
 }
 
 impl BlockTransition {
+    fn frozen(&self) -> BlockTransition {
+        BlockTransition {
+            reads: self.reads.clone(),
+            takes_action: self.takes_action,
+            input: frozen_linear(&self.input),
+            gru: self.gru.frozen(),
+            prior_hidden: frozen_linear(&self.prior_hidden),
+            prior_out: frozen_linear(&self.prior_out),
+        }
+    }
+
     /// h_t = GRU(x(z_t-1, a_t-1), h_t-1) of block slot `j` and its prior p(z_t | h_t).
     fn step(&self, j: usize, prev: &State, prev_action: &Tensor, stoch: usize, min_std: f64) -> Result<(Tensor, Dist)> {
         let mut inputs: Vec<&Tensor> = self.reads.iter().map(|&k| &prev.z[k]).collect();
         if self.takes_action {
             inputs.push(prev_action);
         }
-        let x = self.input.forward(&Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
+        let x = linear(&self.input, &Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
         let h = self.gru.step(&x, &prev.h[j])?;
-        let raw = self.prior_out.forward(&self.prior_hidden.forward(&h)?.elu(1.0)?)?;
+        let raw = linear(&self.prior_out, &linear(&self.prior_hidden, &h)?.elu(1.0)?)?;
         let std = (softplus(&raw.narrow(D::Minus1, stoch, stoch)?)? + min_std)?;
         Ok((h, Dist { mean: raw.narrow(D::Minus1, 0, stoch)?, std }))
     }
@@ -198,6 +209,21 @@ impl Rssm {
             action_dim,
             min_std: cfg.min_std,
         })
+    }
+
+    /// The same model with detached weights, for the actor's step through imagined
+    /// dynamics: gradients reach the states and actions, never the world model's weights.
+    pub fn frozen(&self) -> Rssm {
+        Rssm {
+            active: self.active.clone(),
+            transitions: self.transitions.iter().map(BlockTransition::frozen).collect(),
+            posterior_hidden: frozen_linear(&self.posterior_hidden),
+            posterior_out: frozen_linear(&self.posterior_out),
+            deter: self.deter.clone(),
+            stoch: self.stoch.clone(),
+            action_dim: self.action_dim,
+            min_std: self.min_std,
+        }
     }
 
     /// Position of block `b` among the active ones.
