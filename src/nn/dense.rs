@@ -104,8 +104,7 @@ impl CustomOp2 for ConstRhs {
 
 /// The same layer from candle's ops (and the reference the tests compare with).
 pub fn candle(x: &Tensor, w: &Tensor, b: Option<&Tensor>, act: Option<Act>) -> Result<Tensor> {
-    let y = candle_nn::Linear::new(w.clone(), b.cloned());
-    let y = candle_core::Module::forward(&y, x)?;
+    let y = linear(&candle_nn::Linear::new(w.clone(), b.cloned()), x)?;
     match act {
         Some(a) => a.apply(&y),
         None => Ok(y),
