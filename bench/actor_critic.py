@@ -8,12 +8,10 @@ gradients at 100 and uses Adam. The world model is frozen, as Dreamer's PyTorch 
 it during imagination. Prints one JSON line: ms per update.
 """
 
-import argparse
-import json
 import math
-import time
 
 import torch
+from timing import parser, report
 from torch.nn import functional as F
 
 from world_model import BLOCKS, READS, WorldModel, dist, mlp
@@ -119,14 +117,7 @@ def update(nets, opts, start, real, action_dim):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--batch", type=int, required=True)
-    p.add_argument("--length", type=int, required=True)
-    p.add_argument("--steps", type=int, default=2)
-    p.add_argument("--threads", type=int, required=True)
-    p.add_argument("--action-dim", type=int, default=6)
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
-    args = p.parse_args()
+    args = parser(__doc__).parse_args()
     device, a_dim = torch.device(args.device), args.action_dim
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -147,16 +138,7 @@ def main() -> None:
     def step():
         update((wm, actor, value, target, inverse), opts, start, real, a_dim)
 
-    step()
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    sync()
-    begin = time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    sync()
-    ms = (time.perf_counter() - begin) / args.steps * 1e3
-    print(json.dumps({"ms_per_step": ms, "threads": torch.get_num_threads(), "torch": torch.__version__}))
-
+    report(step, args.steps, device)
 
 if __name__ == "__main__":
     main()

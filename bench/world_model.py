@@ -5,13 +5,11 @@ Adam for the model and for the estimators), at the same shapes and thread count 
 Prints one JSON line: ms per update.
 """
 
-import argparse
-import json
 import math
-import time
 
 import torch
 from encdec import model as pixel_model
+from timing import parser, report
 from torch import nn
 from torch.nn import functional as F
 
@@ -153,14 +151,8 @@ def update(wm, est, opt, est_opt, obs, actions, rewards, vis_frames):
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--batch", type=int, required=True)
-    p.add_argument("--length", type=int, required=True)
-    p.add_argument("--steps", type=int, default=2)
-    p.add_argument("--threads", type=int, required=True)
-    p.add_argument("--action-dim", type=int, default=6)
+    p = parser(__doc__)
     p.add_argument("--vis-frames", type=int, default=64)
-    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     args = p.parse_args()
     device = torch.device(args.device)
     torch.set_num_threads(args.threads)
@@ -178,15 +170,7 @@ def main() -> None:
         # As a training loop does: the uint8 batch goes to the device each update.
         update(wm, est, opt, est_opt, obs.to(device), actions, rewards, args.vis_frames)
 
-    step()
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    sync()
-    start = time.perf_counter()
-    for _ in range(args.steps):
-        step()
-    sync()
-    ms = (time.perf_counter() - start) / args.steps * 1e3
-    print(json.dumps({"ms_per_step": ms, "threads": torch.get_num_threads(), "torch": torch.__version__}))
+    report(step, args.steps, device)
 
 
 if __name__ == "__main__":
