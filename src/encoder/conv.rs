@@ -186,6 +186,22 @@ impl Tap {
 /// the OH * OW input pixels that kernel tap meets, written at `col[r * row_stride..]`.
 /// `parts` is scratch for one channel's [`Phases`].
 fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize, parts: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { im2col_avx2(g, big, col, row_stride, parts) };
+    }
+    im2col_body(g, big, col, row_stride, parts)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn im2col_avx2(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize, parts: &mut [f32]) {
+    im2col_body(g, big, col, row_stride, parts)
+}
+
+#[inline(always)]
+fn im2col_body(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize, parts: &mut [f32]) {
     let ph = Phases::of(g);
     for c in 0..g.c_big {
         let plane = &big[c * g.big_len()..(c + 1) * g.big_len()];
@@ -219,6 +235,22 @@ fn im2col(g: &Geometry, big: &[f32], col: &mut [f32], row_stride: usize, parts: 
 /// overlapping contributions: the adjoint of im2col. Each pixel sums its contributions in
 /// tap order, starting from zero. `parts` is scratch for one channel's [`Phases`].
 fn col2im(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32], parts: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2.
+        return unsafe { col2im_avx2(g, col, row_stride, big, parts) };
+    }
+    col2im_body(g, col, row_stride, big, parts)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn col2im_avx2(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32], parts: &mut [f32]) {
+    col2im_body(g, col, row_stride, big, parts)
+}
+
+#[inline(always)]
+fn col2im_body(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32], parts: &mut [f32]) {
     let ph = Phases::of(g);
     for c in 0..g.c_big {
         let plane = c * g.big_len()..(c + 1) * g.big_len();
