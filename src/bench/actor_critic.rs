@@ -4,17 +4,13 @@
 //! model's fit), after a world-model step made the posterior rollout, on any device; with
 //! `--peer` against the PyTorch mirror `bench/actor_critic.py` in the same run.
 
-use std::time::Instant;
-
+use candle_core::Device;
 use serde_json::{json, Value};
 
-use candle_core::Device;
-
-use super::against_peer;
 use super::world_model::{synthetic, ACTION_DIM};
+use super::{against_peer, ms_per_step, UpdateArgs};
 use ifactor_cip::agent::actor_critic::{ActorCritic, PixelAgent};
 use ifactor_cip::config::Config;
-use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::env::ActionSpace;
 use ifactor_cip::error::Result;
 use ifactor_cip::nn::noise::Noise;
@@ -28,24 +24,16 @@ fn ours_ms(cfg: &Config, b: usize, t: usize, steps: usize, device: &Device) -> R
     let batch = synthetic(b, t)?.to_device(device)?;
     let mut noise = Noise::new(0);
     let (_, rollout) = wm.step(&batch, &mut noise)?;
-    ac.update(&wm.model, &rollout, &batch.prev_actions, &mut noise)?;
-    device.synchronize()?;
-    let start = Instant::now();
-    for _ in 0..steps.max(1) {
+    ms_per_step(device, steps, || {
         ac.update(&wm.model, &rollout, &batch.prev_actions, &mut noise)?;
-    }
-    device.synchronize()?;
-    Ok(start.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64)
+        Ok(())
+    })
 }
 
-pub fn run(device: DeviceSpec, sizes: &[(usize, usize)], (steps, rounds): (usize, usize), peer: bool) -> Result<Value> {
-    let (spec, dev) = (device, device.open()?);
+pub fn run(args: &UpdateArgs) -> Result<Value> {
     let cfg = Config::default();
-    let rows = against_peer("bench/actor_critic.py", sizes, (steps, rounds), peer, spec, |b, t| {
-        ours_ms(&cfg, b, t, steps, &dev)
-    })?;
-    let threads = rayon::current_num_threads();
-    Ok(
-        json!({"bench": "actor-critic", "device": spec.to_string(), "threads": threads, "horizon": cfg.actor_critic.horizon, "sizes": rows}),
-    )
+    let extra = json!({"horizon": cfg.actor_critic.horizon});
+    against_peer("actor-critic", "bench/actor_critic.py", args, extra, |device, b, t| {
+        ours_ms(&cfg, b, t, args.steps, device)
+    })
 }

@@ -17,12 +17,32 @@ use std::path::PathBuf;
 use std::process::Command;
 use std::time::Instant;
 
-use clap::Subcommand;
+use clap::{Args, Subcommand};
 use serde_json::{json, Value};
 
+use candle_core::Device;
 use ifactor_cip::device::DeviceSpec;
 use ifactor_cip::env::venv;
 use ifactor_cip::error::{Error, Result};
+
+/// The options of a bench that times one update, ours against its PyTorch mirror.
+#[derive(Args)]
+pub struct UpdateArgs {
+    /// Also run the PyTorch mirror (see scripts/setup-bench.sh).
+    #[arg(long)]
+    peer: bool,
+    /// cpu, cuda or cuda:N (both sides run there).
+    #[arg(long, default_value = "cpu")]
+    device: DeviceSpec,
+    #[arg(long, default_value_t = 2)]
+    steps: usize,
+    /// Alternating rounds of ours and PyTorch; the best of each is reported.
+    #[arg(long, default_value_t = 1)]
+    rounds: usize,
+    /// Batch sizes as BxT, e.g. 16x50.
+    #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
+    sizes: Vec<String>,
+}
 
 #[derive(Subcommand)]
 pub enum BenchCommand {
@@ -61,38 +81,11 @@ pub enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
         sizes: Vec<String>,
     },
-    /// One full world-model update at 16x50 and 50x50 (ours, PyTorch).
-    WorldModel {
-        /// Also run the PyTorch mirror (bench/world_model.py; see scripts/setup-bench.sh).
-        #[arg(long)]
-        peer: bool,
-        /// cpu, cuda or cuda:N (both sides run there).
-        #[arg(long, default_value = "cpu")]
-        device: DeviceSpec,
-        #[arg(long, default_value_t = 2)]
-        steps: usize,
-        #[arg(long, default_value_t = 1)]
-        rounds: usize,
-        /// Batch sizes as BxT, e.g. 16x50.
-        #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
-        sizes: Vec<String>,
-    },
-    /// One CIP actor-critic update (imagination from every posterior state, H = 15; ours, PyTorch).
-    ActorCritic {
-        /// Also run the PyTorch mirror (bench/actor_critic.py; see scripts/setup-bench.sh).
-        #[arg(long)]
-        peer: bool,
-        /// cpu, cuda or cuda:N (both sides run there).
-        #[arg(long, default_value = "cpu")]
-        device: DeviceSpec,
-        #[arg(long, default_value_t = 2)]
-        steps: usize,
-        #[arg(long, default_value_t = 1)]
-        rounds: usize,
-        /// Batch sizes as BxT, e.g. 16x50.
-        #[arg(long, value_delimiter = ',', default_value = "16x50,50x50")]
-        sizes: Vec<String>,
-    },
+    /// One full world-model update at 16x50 and 50x50 (ours, PyTorch: bench/world_model.py).
+    WorldModel(UpdateArgs),
+    /// One CIP actor-critic update (imagination from every posterior state, H = 15; ours,
+    /// PyTorch: bench/actor_critic.py).
+    ActorCritic(UpdateArgs),
     /// The world-model loss and every gradient on a device against the CPU (fails beyond 1e-3).
     Parity {
         /// cuda or cuda:N (cpu compares the CPU with itself).
@@ -195,14 +188,8 @@ pub fn run(what: BenchCommand) -> Result<String> {
                 .collect::<Result<_>>()?;
             encdec::EncDecBench { sizes, steps, rounds, peer, builtin }.run()?.to_string()
         }
-        BenchCommand::WorldModel { peer, device, steps, rounds, sizes } => {
-            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
-            world_model::run(&sizes, steps, rounds, peer, device)?.to_string()
-        }
-        BenchCommand::ActorCritic { peer, device, steps, rounds, sizes } => {
-            let sizes: Vec<(usize, usize)> = sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
-            actor_critic::run(device, &sizes, (steps, rounds), peer)?.to_string()
-        }
+        BenchCommand::WorldModel(args) => world_model::run(&args)?.to_string(),
+        BenchCommand::ActorCritic(args) => actor_critic::run(&args)?.to_string(),
         BenchCommand::Parity { device, size } => {
             let (b, t) = parse_size("--size", &size)?;
             parity::run(device, b, t)?.to_string()
@@ -266,29 +253,44 @@ pub fn peer_flags(pairs: &[(&str, String)], cip: bool) -> Vec<String> {
     args
 }
 
-/// Ours against a PyTorch mirror `script` at each batch B x T, on `device`: the best of
-/// `rounds` alternating rounds of each (`ours(b, t)` gives one round's ms per update), printed
-/// as a table and returned as JSON rows. Without `peer` only ours runs.
+/// The mean ms of `steps` calls of `step` on `device`, after one untimed call (the first
+/// allocates and, on a GPU, loads its kernels).
+pub fn ms_per_step(device: &Device, steps: usize, mut step: impl FnMut() -> Result<()>) -> Result<f64> {
+    step()?;
+    device.synchronize()?;
+    let start = Instant::now();
+    for _ in 0..steps.max(1) {
+        step()?;
+    }
+    device.synchronize()?;
+    Ok(start.elapsed().as_secs_f64() * 1e3 / steps.max(1) as f64)
+}
+
+/// Ours against the PyTorch mirror `script` at each of `args.sizes`, on `args.device`: the
+/// best of `args.rounds` alternating rounds of each (`ours(device, b, t)` gives one round's
+/// ms per update), printed as a table; the JSON object `bench`, with `extra` and the rows.
+/// Without `--peer` only ours runs.
 pub fn against_peer(
+    bench: &str,
     script: &str,
-    sizes: &[(usize, usize)],
-    (steps, rounds): (usize, usize),
-    peer: bool,
-    device: DeviceSpec,
-    mut ours: impl FnMut(usize, usize) -> Result<f64>,
-) -> Result<Vec<Value>> {
+    args: &UpdateArgs,
+    extra: Value,
+    mut ours: impl FnMut(&Device, usize, usize) -> Result<f64>,
+) -> Result<Value> {
+    let sizes: Vec<(usize, usize)> = args.sizes.iter().map(|s| parse_size("--sizes", s)).collect::<Result<_>>()?;
+    let device = args.device.open()?;
     let threads = rayon::current_num_threads();
     println!("{:<8} {:>12} {:>12} {:>8}", "batch", "ours ms", "torch ms", "ratio");
     let mut rows = Vec::new();
-    for &(b, t) in sizes {
-        let flags = [("--batch", b), ("--length", t), ("--steps", steps), ("--threads", threads)];
-        let mut args = peer_flags(&flags.map(|(k, v)| (k, v.to_string())), false);
-        args.extend(["--device".to_string(), device.to_string()]);
+    for (b, t) in sizes {
+        let flags = [("--batch", b), ("--length", t), ("--steps", args.steps), ("--threads", threads)];
+        let mut peer_args = peer_flags(&flags.map(|(k, v)| (k, v.to_string())), false);
+        peer_args.extend(["--device".to_string(), args.device.to_string()]);
         let (mut best, mut torch) = (f64::MAX, None::<f64>);
-        for _ in 0..rounds.max(1) {
-            best = best.min(ours(b, t)?);
-            if peer {
-                let ms = peer_ms(script, &args)?;
+        for _ in 0..args.rounds.max(1) {
+            best = best.min(ours(&device, b, t)?);
+            if args.peer {
+                let ms = peer_ms(script, &peer_args)?;
                 torch = Some(torch.map_or(ms, |prev| prev.min(ms)));
             }
         }
@@ -297,7 +299,12 @@ pub fn against_peer(
         println!("{:<8} {best:>12.1} {:>12} {:>8}", format!("{b}x{t}"), fmt(torch, 1), fmt(ratio, 3));
         rows.push(json!({"size": format!("{b}x{t}"), "ours_ms": best, "torch_ms": torch, "ratio": ratio}));
     }
-    Ok(rows)
+    let mut out = json!({"bench": bench, "device": args.device.to_string(), "threads": threads,
+        "steps": args.steps, "rounds": args.rounds, "sizes": rows});
+    if let (Some(out), Value::Object(extra)) = (out.as_object_mut(), extra) {
+        out.extend(extra);
+    }
+    Ok(out)
 }
 
 /// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.

@@ -3,14 +3,11 @@
 //! PyTorch mirror `bench/world_model.py`, same shapes, threads and device, in one run. As
 //! in training, each update moves its uint8 batch from the host to the device.
 
-use std::time::Instant;
-
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
-use super::against_peer;
-use ifactor_cip::device::DeviceSpec;
+use super::{against_peer, ms_per_step, UpdateArgs};
 use ifactor_cip::error::Result;
 use ifactor_cip::nn::noise::Noise;
 use ifactor_cip::world_model::batch::Batch;
@@ -40,27 +37,15 @@ pub fn ours_ms(batch: usize, length: usize, steps: usize, device: &Device) -> Re
     let mut learner = WorldModelLearner::new(&cfg, ACTION_DIM, false, 0, device)?;
     let host = synthetic(batch, length)?;
     let mut noise = Noise::new(0);
-    let mut step = || -> Result<()> {
+    ms_per_step(device, steps, || {
         let data = host.to_device(device)?;
         learner.step(&data, &mut noise)?;
         Ok(())
-    };
-    step()?;
-    device.synchronize()?;
-    let start = Instant::now();
-    for _ in 0..steps {
-        step()?;
-    }
-    device.synchronize()?;
-    Ok(start.elapsed().as_secs_f64() * 1e3 / steps as f64)
+    })
 }
 
-pub fn run(sizes: &[(usize, usize)], steps: usize, rounds: usize, peer: bool, device: DeviceSpec) -> Result<Value> {
-    let (spec, device) = (device, device.open()?);
-    let rows =
-        against_peer("bench/world_model.py", sizes, (steps, rounds), peer, spec, |b, t| ours_ms(b, t, steps, &device))?;
-    let threads = rayon::current_num_threads();
-    Ok(
-        json!({"bench": "world-model", "device": spec.to_string(), "threads": threads, "steps": steps, "rounds": rounds, "sizes": rows}),
-    )
+pub fn run(args: &UpdateArgs) -> Result<Value> {
+    against_peer("world-model", "bench/world_model.py", args, json!({}), |device, b, t| {
+        ours_ms(b, t, args.steps, device)
+    })
 }
