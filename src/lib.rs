@@ -2,11 +2,11 @@
 //! Prioritization, on candle.
 //!
 //! The modules form a one-way graph, from the building blocks up (docs/design.md, "Layout"):
-//! `error`, `device`, `linalg`, `keys` -> `nn` (layers, parameters, Adam, noise, distributions) ->
-//! `env` (the bridge to Python), `encoder` -> `world_model` -> `cip` -> `agent` -> `config`
-//! -> `train` (run loops, replay, checkpoints, logs) -> `probe` (analysis of a trained model)
-//! and `sweep` (grids of runs, here or on SLURM) -> `report` (a sweep's results with
-//! bootstrap intervals).
+//! `error`, `device`, `linalg`, `nan_json`, `keys` -> `nn` (layers, parameters, Adam, noise,
+//! distributions) -> `env` (the bridge to Python), `encoder` -> `world_model` -> `cip` ->
+//! `agent` -> `config` -> `train` (run loops, replay, checkpoints, logs) -> `probe` (analysis
+//! of a trained model) and `sweep` (grids of runs, here or on SLURM) -> `report` (a sweep's
+//! results with bootstrap intervals).
 
 // Numeric kernels index several arrays with one loop variable; an iterator chain would hide
 // the arithmetic.
@@ -22,6 +22,7 @@ pub mod env;
 pub mod error;
 pub mod keys;
 pub mod linalg;
+pub mod nan_json;
 pub mod nn;
 pub mod probe;
 pub mod report;

@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{event_files, rows};
+use common::{event_files, is_wall_clock, rows};
 
 use std::process::Command;
 
@@ -274,6 +274,15 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    let split = stdout.lines().find(|l| l.starts_with("time: ")).unwrap_or_default();
+    assert!(split.contains("actor-critic updates") && split.contains("env stepping"), "{stdout}");
+    // The time split is carried over the resume: its cumulative columns never fall back.
+    let total: Vec<f64> = std::fs::read_to_string(killed.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["time_total_s"].as_f64())
+        .collect();
+    assert!(total.len() >= 10 && total.windows(2).all(|w| w[1] >= w[0]), "{total:?}");
     let (a, b) = (rows(&whole), rows(&killed));
     assert!(a.len() >= 10 && a.iter().any(|r| r.contains_key("causal_weight_0") && r.contains_key("alpha")), "{a:?}");
     assert_eq!(a, b, "a resumed state run logs what the uninterrupted one did");
@@ -282,7 +291,7 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         let mut all: Vec<(i64, String)> = event_files(dir)
             .iter()
             .flat_map(|p| ifactor_cip::train::tensorboard::read_scalars(p).unwrap())
-            .filter(|(_, tag, _)| tag != "wall_s")
+            .filter(|(_, tag, _)| !is_wall_clock(tag))
             .map(|(step, tag, _)| (step, tag))
             .collect();
         all.sort();

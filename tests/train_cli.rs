@@ -222,7 +222,13 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     let (whole, killed) = (base.join("whole"), base.join("killed"));
     let out = train_agent(&whole).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    assert!(String::from_utf8_lossy(&out.stdout).contains("random policy: return"));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("random policy: return"));
+    // The run ends with where its time went.
+    let split = stdout.lines().find(|l| l.starts_with("time: ")).unwrap_or_default();
+    for phase in ["env stepping", "world-model updates", "actor-critic updates", "evaluation", "checkpoints"] {
+        assert!(split.contains(phase), "{phase}: {stdout}");
+    }
     let still = image::open(whole.join("plots/eval_episode.png")).unwrap();
     assert!(still.width() > 8 * 128 && still.height() > 5 * 128, "frames, reconstruction and four blocks, 8 steps");
 

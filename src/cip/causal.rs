@@ -16,29 +16,15 @@ use super::lingam;
 use crate::error::Result;
 use crate::linalg::std;
 
-/// Serde for f64 vectors that may hold NaN (a structure before its first discovery): JSON
-/// writes NaN as null, and null is read back as NaN.
-mod nan_as_null {
-    use serde::{Deserialize, Deserializer, Serialize, Serializer};
-
-    pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
-        v.iter().map(|x| (!x.is_nan()).then_some(*x)).collect::<Vec<Option<f64>>>().serialize(s)
-    }
-
-    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
-        Ok(Vec::<Option<f64>>::deserialize(d)?.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
-    }
-}
-
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CausalStructure {
     /// w_j per action dimension; their mean is 1.
     pub weights: Vec<f32>,
     /// U: the state dimensions with no effect on the reward.
     pub uncontrollable: Vec<usize>,
-    #[serde(with = "nan_as_null")]
+    #[serde(with = "crate::nan_json::vec")]
     pub m_sr: Vec<f64>,
-    #[serde(with = "nan_as_null")]
+    #[serde(with = "crate::nan_json::vec")]
     pub m_ar: Vec<f64>,
 }
 

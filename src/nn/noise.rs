@@ -5,6 +5,7 @@ use candle_core::{Device, Result, Shape, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
+use serde::{Deserialize, Serialize};
 
 pub struct Noise {
     pub rng: ChaCha8Rng,
@@ -29,20 +30,29 @@ impl Noise {
     }
 }
 
-/// A ChaCha RNG's exact position (seed, stream, word position), for checkpoints.
-pub fn rng_state(rng: &ChaCha8Rng) -> serde_json::Value {
-    serde_json::json!({"seed": rng.get_seed().to_vec(), "stream": rng.get_stream(), "word_pos": rng.get_word_pos().to_string()})
+/// A ChaCha RNG's exact position (seed, stream, word position), as a checkpoint stores it.
+/// The word position is a u128, which JSON numbers cannot hold, so it is written as a string.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+pub struct RngState {
+    seed: Vec<u8>,
+    stream: u64,
+    word_pos: String,
 }
 
-/// The RNG at the position [`rng_state`] recorded.
-pub fn rng_from_state(v: &serde_json::Value) -> crate::Result<ChaCha8Rng> {
-    let bad = || crate::Error::Msg(format!("checkpoint: bad RNG state {v}"));
-    let seed: Vec<u8> = serde_json::from_value(v["seed"].clone()).map_err(|_| bad())?;
-    let seed: [u8; 32] = seed.try_into().map_err(|_| bad())?;
-    let mut rng = ChaCha8Rng::from_seed(seed);
-    rng.set_stream(v["stream"].as_u64().ok_or_else(bad)?);
-    rng.set_word_pos(v["word_pos"].as_str().and_then(|s| s.parse::<u128>().ok()).ok_or_else(bad)?);
-    Ok(rng)
+impl RngState {
+    pub fn of(rng: &ChaCha8Rng) -> Self {
+        RngState { seed: rng.get_seed().to_vec(), stream: rng.get_stream(), word_pos: rng.get_word_pos().to_string() }
+    }
+
+    /// The RNG at the recorded position.
+    pub fn rng(&self) -> crate::Result<ChaCha8Rng> {
+        let bad = || crate::Error::Msg(format!("checkpoint: bad RNG state {self:?}"));
+        let seed: [u8; 32] = self.seed.clone().try_into().map_err(|_| bad())?;
+        let mut rng = ChaCha8Rng::from_seed(seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(self.word_pos.parse::<u128>().map_err(|_| bad())?);
+        Ok(rng)
+    }
 }
 
 #[cfg(test)]
@@ -55,7 +65,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         rng.set_stream(3);
         let _: Vec<u32> = (0..17).map(|_| rng.random()).collect();
-        let mut back = rng_from_state(&rng_state(&rng)).unwrap();
+        let mut back = RngState::of(&rng).rng().unwrap();
         let a: Vec<u64> = (0..10).map(|_| rng.random()).collect();
         let b: Vec<u64> = (0..10).map(|_| back.random()).collect();
         assert_eq!(a, b);

@@ -11,6 +11,7 @@ use crate::env::python::PyVecEnv;
 use crate::env::VecEnv;
 use crate::error::{Error, Result};
 use crate::train::replay::SequenceReplay;
+use crate::train::run_state::Episodes;
 
 /// The frames of a (n, H, W, C) uint8 batch, one byte vector per copy.
 fn frames(obs: &Tensor) -> Result<Vec<Vec<u8>>> {
@@ -22,11 +23,9 @@ fn frames(obs: &Tensor) -> Result<Vec<Vec<u8>>> {
 pub struct CollectorState {
     pub env_steps: u64,
     pub faults: u64,
-    /// Episodes begun so far by each copy, less one: the index of its current episode.
-    pub episodes: Vec<u64>,
     pub first: Vec<bool>,
-    pub returns: Vec<f64>,
-    pub finished: Vec<f64>,
+    #[serde(flatten)]
+    pub open: Episodes,
 }
 
 pub struct Collector {
@@ -35,10 +34,7 @@ pub struct Collector {
     pub obs: Tensor,
     /// Whether each copy's current frame is the first of an episode.
     pub first: Vec<bool>,
-    episodes: Vec<u64>,
-    returns: Vec<f64>,
-    /// Returns of the episodes finished since the last [`Collector::take_returns`].
-    finished: Vec<f64>,
+    open: Episodes,
     /// Env steps so far (agent steps times action repeat, summed over copies).
     pub env_steps: u64,
     /// Env exceptions survived so far (each ended an episode; the env was rebuilt).
@@ -53,16 +49,7 @@ impl Collector {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector {
-            env,
-            obs,
-            first: vec![true; n],
-            episodes: vec![0; n],
-            returns: vec![0.0; n],
-            finished: Vec::new(),
-            env_steps: 0,
-            faults: 0,
-        })
+        Ok(Collector { env, obs, first: vec![true; n], open: Episodes::new(n), env_steps: 0, faults: 0 })
     }
 
     /// Put every copy of a fresh `env` back where `state` left it: reset it with its
@@ -71,7 +58,7 @@ impl Collector {
     pub fn resume(mut env: PyVecEnv, seed: u64, state: CollectorState, replay: &SequenceReplay) -> Result<Self> {
         env.reset(Some(seed))?;
         let mut rows = Vec::new();
-        for (i, &episode) in state.episodes.iter().enumerate() {
+        for (i, &episode) in state.open.episodes.iter().enumerate() {
             let (actions, last) = replay
                 .open_episode_actions(i)
                 .ok_or_else(|| Error::Msg(format!("resume: the replay has no open episode for env copy {i}")))?;
@@ -89,9 +76,7 @@ impl Collector {
             env,
             obs,
             first: state.first,
-            episodes: state.episodes,
-            returns: state.returns,
-            finished: state.finished,
+            open: state.open,
             env_steps: state.env_steps,
             faults: state.faults,
         })
@@ -101,10 +86,8 @@ impl Collector {
         CollectorState {
             env_steps: self.env_steps,
             faults: self.faults,
-            episodes: self.episodes.clone(),
             first: self.first.clone(),
-            returns: self.returns.clone(),
-            finished: self.finished.clone(),
+            open: self.open.clone(),
         }
     }
 
@@ -125,11 +108,9 @@ impl Collector {
                 _ => next[i].clone(),
             };
             replay.add_step(i, &action, out.reward[i], &last, out.terminated[i])?;
-            self.returns[i] += out.reward[i] as f64;
+            self.open.record(i, out.reward[i], done);
             self.first[i] = done;
             if done {
-                self.finished.push(std::mem::take(&mut self.returns[i]));
-                self.episodes[i] += 1;
                 replay.start_episode(i, &next[i])?;
             }
         }
@@ -138,7 +119,8 @@ impl Collector {
         Ok(())
     }
 
-    pub fn take_returns(&mut self) -> Vec<f64> {
-        std::mem::take(&mut self.finished)
+    /// The mean return of the episodes finished since the last call, if any finished.
+    pub fn take_mean_return(&mut self) -> Option<f64> {
+        self.open.take_mean_return()
     }
 }

@@ -10,7 +10,6 @@ use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::agent::actor_critic::ActorCritic;
 use crate::agent::online::OnlineFilter;
@@ -18,15 +17,17 @@ use crate::config::Config;
 use crate::env::python::PyVecEnv;
 use crate::env::{random_actions, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
-use crate::nn::noise::{rng_from_state, rng_state, Noise};
+use crate::nn::noise::{Noise, RngState};
 use crate::nn::store::{restore, weights};
 use crate::train::checkpoint;
-use crate::train::collect::Collector;
+use crate::train::collect::{Collector, CollectorState};
 use crate::train::evaluate::{evaluate, Policy};
 use crate::train::replay::SequenceReplay;
 use crate::train::run_dir::{Row, RunDir};
+use crate::train::run_state::{Rngs, RunState};
 use crate::train::seeds::Seeds;
 use crate::train::signals;
+use crate::train::timing::{Phase, Timings};
 use crate::world_model::learner::WorldModelLearner;
 
 /// The networks of a pixel run: the world model, and the actor-critic unless the run
@@ -116,7 +117,7 @@ fn accumulate(sums: &mut Row, metrics: impl IntoIterator<Item = (String, f32)>, 
 }
 
 /// Where the loop's schedules stand.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 struct Counters {
     updates: u64,
     next_update: u64,
@@ -124,13 +125,23 @@ struct Counters {
     next_eval: u64,
 }
 
-/// Where a run starts: its replay, collector, schedules and random streams (actions, replay
-/// sampling, update noise, acting noise), fresh or from its latest checkpoint.
+/// The pixel mode's part of a checkpoint's state ([`RunState`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct PixelState {
+    counters: Counters,
+    actor_critic_updates: u64,
+    non_finite: usize,
+    collector: CollectorState,
+}
+
+/// Where a run starts: its replay, collector, schedules, random streams (actions, replay
+/// sampling, update noise, acting noise) and time split, fresh or from its latest checkpoint.
 struct Start {
     replay: SequenceReplay,
     collector: Collector,
     counters: Counters,
     rngs: [ChaCha8Rng; 4],
+    time: Timings,
 }
 
 impl Start {
@@ -146,7 +157,7 @@ impl Start {
             next_eval,
         };
         let rngs = [seeds.actions, seeds.replay, seeds.noise, seeds.actions ^ 0x5a].map(ChaCha8Rng::seed_from_u64);
-        Ok(Start { replay, collector, counters, rngs })
+        Ok(Start { replay, collector, counters, rngs, time: Timings::default() })
     }
 
     /// The latest checkpoint of `run`, with the learner's weights, optimisers and the
@@ -160,38 +171,34 @@ impl Start {
         filter: Option<&mut OnlineFilter>,
     ) -> Result<Self> {
         let dir = checkpoint::latest(&run.path)?;
-        let state = checkpoint::read_state(&dir)?;
-        let field = |k: &str| {
-            state.get(k).cloned().ok_or_else(|| {
-                let why = "only the latest checkpoint of a run can be resumed";
-                Error::Msg(format!("{}: state.json has no {k}; {why}", dir.display()))
-            })
-        };
-        let parse_err = |e: serde_json::Error| Error::Msg(format!("{}: {e}", dir.display()));
+        let state = RunState::<PixelState>::read(&dir)?;
         learner.restore_weights(&dir)?;
         learner.restore_training_state(&dir)?;
-        let counters: Counters = serde_json::from_value(field("counters")?).map_err(parse_err)?;
+        let PixelState { counters, actor_critic_updates, non_finite, collector } = state.mode;
         if let Some(ac) = learner.ac.as_mut() {
-            ac.updates = serde_json::from_value(field("actor_critic_updates")?).map_err(parse_err)?;
+            ac.updates = actor_critic_updates;
         }
-        learner.wm.non_finite = serde_json::from_value(field("non_finite")?).map_err(parse_err)?;
+        learner.wm.non_finite = non_finite;
         if let Some(f) = filter {
             f.load(&checkpoint::read(&dir, "filter")?)?;
         }
-        let step: u64 = serde_json::from_value(field("env_steps")?).map_err(parse_err)?;
-        let replay =
-            SequenceReplay::load(&checkpoint::replay_path(&run.path, step), &spec.obs_shape, spec.action.dim())?;
-        let collected = serde_json::from_value(field("collector")?).map_err(parse_err)?;
-        let collector = Collector::resume(env, seeds.env, collected, &replay)?;
-        let rngs = field("rngs")?;
-        let rng = |k: &str| rng_from_state(&rngs[k]);
-        let (steps, updates) = (collector.env_steps, counters.updates);
-        println!("resumed from {} ({steps} env steps, {updates} updates)", dir.display());
+        let replay = SequenceReplay::load(
+            &checkpoint::replay_path(&run.path, state.env_steps),
+            &spec.obs_shape,
+            spec.action.dim(),
+        )?;
+        let collector = Collector::resume(env, seeds.env, collector, &replay)?;
+        let r = &state.rngs;
+        let act_noise = r.act_noise.as_ref().ok_or_else(|| {
+            Error::Msg(format!("{}: state.json has no rngs.act_noise; it is not a pixel run's", dir.display()))
+        })?;
+        println!("resumed from {} ({} env steps, {} updates)", dir.display(), collector.env_steps, counters.updates);
         Ok(Start {
             replay,
             collector,
             counters,
-            rngs: [rng("actions")?, rng("replay")?, rng("noise")?, rng("act_noise")?],
+            rngs: [r.actions.rng()?, r.replay.rng()?, r.noise.rng()?, act_noise.rng()?],
+            time: state.time,
         })
     }
 }
@@ -212,6 +219,8 @@ pub struct PixelRun<'a> {
     /// Where the networks run (`train.device`).
     device: Device,
     counters: Counters,
+    /// Where the run's wall time has gone, earlier processes included.
+    time: Timings,
     start: Instant,
     /// When the last metrics row was written, and the env steps then.
     last_row: (Instant, u64),
@@ -241,7 +250,7 @@ impl<'a> PixelRun<'a> {
         } else {
             Start::fresh(cfg, &spec, env, &seeds)?
         };
-        let Start { replay, collector, counters, rngs: [action_rng, replay_rng, noise, act_noise] } = start;
+        let Start { replay, collector, counters, rngs: [action_rng, replay_rng, noise, act_noise], time } = start;
         let collector_steps = collector.env_steps;
         Ok(PixelRun {
             cfg,
@@ -257,6 +266,7 @@ impl<'a> PixelRun<'a> {
             counters,
             seeds,
             device,
+            time,
             start: Instant::now(),
             last_row: (Instant::now(), collector_steps),
         })
@@ -265,28 +275,39 @@ impl<'a> PixelRun<'a> {
     /// Weights, optimisers, the filter, counters, RNGs and the collector's state in
     /// `checkpoints/step_<n>/`, and the replay in `checkpoints/replay_<n>.safetensors`
     /// (only the latest checkpoint keeps one: older ones hold weights for `cip eval`).
-    fn checkpoint(&self, run: &RunDir) -> Result<()> {
+    fn checkpoint(&mut self, run: &RunDir) -> Result<()> {
+        let started = Instant::now();
+        self.write_checkpoint(run)?;
+        self.time.add(Phase::Checkpoint, started);
+        Ok(())
+    }
+
+    fn write_checkpoint(&self, run: &RunDir) -> Result<()> {
         let step = self.collector.env_steps;
         let mut files = self.learner.files()?;
         if let Some(f) = &self.filter {
             files.push(("filter", f.tensors()));
         }
         self.replay.save(&checkpoint::replay_path(&run.path, step))?;
-        let state = json!({
-            "env_steps": step,
-            "name": self.cfg.name,
-            "agent": self.cfg.agent.name(),
-            "counters": self.counters,
-            "actor_critic_updates": self.learner.ac.as_ref().map_or(0, |ac| ac.updates),
-            "non_finite": self.learner.wm.non_finite,
-            "collector": self.collector.state(),
-            "rngs": {
-                "actions": rng_state(&self.action_rng),
-                "replay": rng_state(&self.replay_rng),
-                "noise": rng_state(&self.noise.rng),
-                "act_noise": rng_state(&self.act_noise.rng),
+        let state = RunState {
+            env_steps: step,
+            name: self.cfg.name.clone(),
+            agent: self.cfg.agent,
+            rngs: Rngs {
+                actions: RngState::of(&self.action_rng),
+                replay: RngState::of(&self.replay_rng),
+                noise: RngState::of(&self.noise.rng),
+                act_noise: Some(RngState::of(&self.act_noise.rng)),
             },
-        });
+            time: self.time.saved(),
+            mode: PixelState {
+                counters: self.counters,
+                actor_critic_updates: self.learner.ac.as_ref().map_or(0, |ac| ac.updates),
+                non_finite: self.learner.wm.non_finite,
+                collector: self.collector.state(),
+            },
+        }
+        .to_json()?;
         checkpoint::save(&run.path, step, &files, &state, self.cfg.train.keep_checkpoints)?;
         checkpoint::prune_replays(&run.path, step)
     }
@@ -329,6 +350,7 @@ impl<'a> PixelRun<'a> {
             self.learner.wm.step(&batch, &mut self.noise)?;
             self.counters.updates += 1;
         }
+        self.time.add(Phase::WorldModel, started);
         Ok(format!(
             "pretrained the world model: {} updates in {:.0} s",
             self.counters.updates - first,
@@ -341,28 +363,29 @@ impl<'a> PixelRun<'a> {
         let (t, mut row) = (&self.cfg.train, Row::new());
         let started = Instant::now();
         for _ in 0..t.updates {
+            let wm_started = Instant::now();
             let batch = self.replay.sample(t.batch, t.length, &mut self.replay_rng, &self.device)?;
             let (metrics, rollout) = self.learner.wm.step(&batch, &mut self.noise)?;
             accumulate(&mut row, metrics, t.updates);
+            self.time.add(Phase::WorldModel, wm_started);
             if let Some(ac) = self.learner.ac.as_mut() {
-                accumulate(
-                    &mut row,
-                    ac.update(&self.learner.wm.model, &rollout, &batch.prev_actions, &mut self.noise)?,
-                    t.updates,
-                );
+                let ac_started = Instant::now();
+                let metrics = ac.update(&self.learner.wm.model, &rollout, &batch.prev_actions, &mut self.noise)?;
+                accumulate(&mut row, metrics, t.updates);
+                self.time.add(Phase::ActorCritic, ac_started);
             }
             self.counters.updates += 1;
         }
         let updates_per_s = t.updates as f64 / started.elapsed().as_secs_f64();
-        let returns = self.collector.take_returns();
-        if !returns.is_empty() {
-            row.insert("return".into(), returns.iter().sum::<f64>() / returns.len() as f64);
+        if let Some(mean) = self.collector.take_mean_return() {
+            row.insert("return".into(), mean);
         }
         let steps = self.collector.env_steps;
         if let (Some(env), Some(ac), true) =
             (self.eval_env.as_mut(), self.learner.ac.as_ref(), steps >= self.counters.next_eval)
         {
             self.counters.next_eval += self.cfg.eval.every as u64;
+            let eval_started = Instant::now();
             evaluate(
                 env,
                 &Policy::Agent { wm: &self.learner.wm.model, ac },
@@ -371,6 +394,7 @@ impl<'a> PixelRun<'a> {
                 false,
             )?
             .log_into(&mut row, "eval");
+            self.time.add(Phase::Eval, eval_started);
         }
         row.insert("env_steps".into(), steps as f64);
         row.insert("env_faults".into(), self.collector.faults as f64);
@@ -380,6 +404,7 @@ impl<'a> PixelRun<'a> {
         let (since, from) = std::mem::replace(&mut self.last_row, (Instant::now(), steps));
         row.insert("env_steps_per_s".into(), (steps - from) as f64 / since.elapsed().as_secs_f64());
         row.insert("wall_s".into(), self.start.elapsed().as_secs_f64());
+        self.time.log_into(&mut row);
         Ok(row)
     }
 
@@ -387,8 +412,9 @@ impl<'a> PixelRun<'a> {
     /// still in the log. Nothing for the world model alone.
     fn final_evaluation(&mut self, run: &mut RunDir) -> Result<()> {
         let (Some(env), Some(ac)) = (self.eval_env.as_mut(), self.learner.ac.as_ref()) else { return Ok(()) };
-        let (wm, steps) = (&self.learner.wm.model, self.collector.env_steps);
+        let (wm, steps, started) = (&self.learner.wm.model, self.collector.env_steps, Instant::now());
         let e = evaluate(env, &Policy::Agent { wm, ac }, self.cfg.eval.episodes, self.seeds.eval_env, true)?;
+        self.time.add(Phase::Eval, started);
         println!("final evaluation: {}", e.summary());
         let mut row = Row::from([
             ("env_steps".to_string(), steps as f64),
@@ -412,7 +438,9 @@ impl<'a> PixelRun<'a> {
         let t = &cfg.train;
         println!("run directory: {}", run.path.display());
         if let (Some(env), true, 0) = (self.eval_env.as_mut(), cfg.eval.random_baseline, self.collector.env_steps) {
+            let started = Instant::now();
             let random = evaluate(env, &Policy::Random, cfg.eval.episodes, self.seeds.eval_env, false)?;
+            self.time.add(Phase::Eval, started);
             println!("random policy: {}", random.summary());
             let mut row = Row::from([("env_steps".to_string(), 0.0)]);
             random.log_into(&mut row, "random");
@@ -433,8 +461,10 @@ impl<'a> PixelRun<'a> {
             }
             // Only a run stopped while it pretrained owes updates before its next env step.
             if !self.owes_pretraining() {
+                let started = Instant::now();
                 let actions = self.act()?;
                 self.collector.step(&actions, &mut self.replay)?;
+                self.time.add(Phase::Env, started);
                 bar.set_position(self.collector.env_steps);
             }
             if self.update_due() {
@@ -468,6 +498,7 @@ impl<'a> PixelRun<'a> {
             self.counters.updates,
             self.start.elapsed().as_secs_f64()
         );
+        println!("{}", self.time.summary());
         Ok(())
     }
 }

@@ -16,7 +16,6 @@ use candle_core::{Device, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use serde_json::json;
 
 use crate::agent::sac::Sac;
 use crate::cip::causal::{counterfactual_rows, CausalStructure};
@@ -24,13 +23,15 @@ use crate::config::{Agent, Config};
 use crate::env::python::PyVecEnv;
 use crate::env::{host_actions, ActionSpace, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
-use crate::nn::noise::{rng_from_state, rng_state, Noise};
+use crate::nn::noise::{Noise, RngState};
 use crate::nn::store::restore;
 use crate::train::causal_log::{self, Discovery};
 use crate::train::checkpoint;
 use crate::train::evaluate::{evaluate, Policy};
 use crate::train::run_dir::{Row, RunDir};
+use crate::train::run_state::{Episodes, Rngs, RunState};
 use crate::train::seeds::Seeds;
+use crate::train::timing::{Phase, Timings};
 use crate::train::transition_replay::TransitionReplay;
 
 /// [s, a, r] rows of the local causal buffer, as DirectLiNGAM's columns.
@@ -90,13 +91,36 @@ pub fn load_actor(run: &Path, cfg: &Config, spec: &EnvSpec) -> Result<(Sac, Path
 }
 
 /// When the next of each event is due, in env steps.
-#[derive(Debug, Clone, Copy, Serialize, Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 struct Schedule {
     update: u64,
     log: u64,
     eval: u64,
     causal: u64,
     checkpoint: u64,
+}
+
+/// The state mode's part of a checkpoint's state ([`RunState`]); the replay, the causal
+/// buffer, the agent's tensors and the open episodes' actions are safetensors beside it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+struct SacState {
+    updates: u64,
+    due: Schedule,
+    causal: CausalStructure,
+    #[serde(flatten)]
+    open: Episodes,
+    /// The next metrics row, and the sums and counts of the update metrics since the last one.
+    #[serde(with = "crate::nan_json::map")]
+    row: Row,
+    #[serde(with = "crate::nan_json::map")]
+    sums: Row,
+    #[serde(default, with = "crate::nan_json::map")]
+    counts: Row,
+    /// Checkpoints from before per-key counts: every key was logged by `summed` updates.
+    #[serde(default, skip_serializing)]
+    summed: Option<f64>,
+    #[serde(default)]
+    last_eval: Option<(u64, String)>,
 }
 
 /// A state-mode run in progress.
@@ -117,13 +141,12 @@ struct StateRun<'a> {
     obs: Tensor,
     env_steps: u64,
     due: Schedule,
-    /// Each copy's episode index, and the env-space actions of its open episode: what puts
-    /// the copy back mid-episode on resume (an episode is a function of its seed and actions).
-    episodes: Vec<u64>,
+    /// Each copy's episode and return so far, and the returns ended since the last row.
+    open: Episodes,
+    /// The env-space actions of each copy's open episode: with the episode's index, what
+    /// puts the copy back mid-episode on resume (an episode is a function of its seed and
+    /// actions).
     open_actions: Vec<Vec<Vec<f32>>>,
-    /// Each copy's return so far, and the returns of the episodes ended since the last row.
-    running: Vec<f64>,
-    finished: Vec<f64>,
     /// The next metrics row, and the sums of the update metrics since the last one with the
     /// number of updates that logged each (CIP-SAC's empowerment terms start mid-run).
     row: Row,
@@ -131,6 +154,8 @@ struct StateRun<'a> {
     counts: Row,
     /// The step and summary of the latest evaluation, which the final one need not repeat.
     last_eval: Option<(u64, String)>,
+    /// Where the run's wall time has gone, earlier processes included.
+    time: Timings,
     start: Instant,
 }
 
@@ -164,14 +189,13 @@ impl<'a> StateRun<'a> {
             obs,
             env_steps: 0,
             due,
-            episodes: vec![0; cfg.env.num_envs],
+            open: Episodes::new(cfg.env.num_envs),
             open_actions: vec![Vec::new(); cfg.env.num_envs],
-            running: vec![0f64; cfg.env.num_envs],
-            finished: Vec::new(),
             row: Row::new(),
             sums: Row::new(),
             counts: Row::new(),
             last_eval: None,
+            time: Timings::default(),
             start: Instant::now(),
             spec,
             seeds,
@@ -207,10 +231,8 @@ impl<'a> StateRun<'a> {
             self.replay.push(&s[i], &a[i], out.reward[i], &last, out.terminated[i]);
             let row = s[i].iter().chain(&a[i]).copied().chain(std::iter::once(out.reward[i])).collect();
             push_bounded(&mut self.local, row, self.cfg.causal.sample_size);
-            self.running[i] += out.reward[i] as f64;
+            self.open.record(i, out.reward[i], done);
             if done {
-                self.finished.push(std::mem::take(&mut self.running[i]));
-                self.episodes[i] += 1;
                 self.open_actions[i].clear();
             }
         }
@@ -282,14 +304,14 @@ impl<'a> StateRun<'a> {
             let n = counts[&k];
             self.row.insert(k, v / n);
         }
-        if !self.finished.is_empty() {
-            self.row.insert("return".into(), self.finished.iter().sum::<f64>() / self.finished.len() as f64);
-            self.finished.clear();
+        if let Some(mean) = self.open.take_mean_return() {
+            self.row.insert("return".into(), mean);
         }
         let steps = self.env_steps;
         self.row.insert("env_steps".into(), steps as f64);
         self.row.insert("updates".into(), self.sac.updates as f64);
         self.row.insert("wall_s".into(), self.start.elapsed().as_secs_f64());
+        self.time.log_into(&mut self.row);
         let get = |k: &str| self.row.get(k).map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
         let success = self.row.get("eval_success").map(|s| format!(" | eval success {s:.2}")).unwrap_or_default();
         let rate = steps as f64 / self.start.elapsed().as_secs_f64();
@@ -309,9 +331,13 @@ impl<'a> StateRun<'a> {
         let (cfg, (s_dim, a_dim)) = (self.cfg, dims(&self.spec)?);
         if self.sac.cip.is_some() && self.env_steps >= self.due.causal && self.local.len() > s_dim + a_dim + 1 {
             self.due.causal += cfg.causal.interval as u64;
+            let started = Instant::now();
             self.discover(run)?;
+            self.time.add(Phase::CausalDiscovery, started);
         }
+        let started = Instant::now();
         self.update()?;
+        self.time.add(Phase::ActorCritic, started);
         // The run's last step is evaluated too, into the same row.
         let eval_due = self.env_steps >= self.due.eval;
         if eval_due {
@@ -319,10 +345,12 @@ impl<'a> StateRun<'a> {
         }
         let evaluated = eval_due || self.env_steps >= cfg.train.env_steps as u64;
         if evaluated {
+            let started = Instant::now();
             let e =
                 evaluate(&mut self.eval_env, &Policy::Sac(&self.sac), cfg.eval.episodes, self.seeds.eval_env, false)?;
             e.log_into(&mut self.row, "eval");
             self.last_eval = Some((self.env_steps, e.summary()));
+            self.time.add(Phase::Eval, started);
         }
         // Every evaluation gets its row, between the train.log_every ones too.
         let log_due = self.env_steps >= self.due.log;
@@ -343,7 +371,8 @@ impl<'a> StateRun<'a> {
     /// (weights, targets, Adam moments, alpha), the causal buffer and structure, the
     /// schedules and the partial metrics row, every RNG, each copy's open episode; and the
     /// replay beside it.
-    fn checkpoint(&self, run: &RunDir) -> Result<()> {
+    fn checkpoint(&mut self, run: &RunDir) -> Result<()> {
+        let started = Instant::now();
         let (step, cpu) = (self.env_steps, Device::Cpu);
         let mut files = self.sac.files()?;
         let width = self.local.front().map_or(0, Vec::len);
@@ -361,59 +390,52 @@ impl<'a> StateRun<'a> {
         }
         files.push(("episodes", episodes));
         self.replay.save(&checkpoint::replay_path(&run.path, step))?;
-        let state = json!({
-            "env_steps": step,
-            "name": self.cfg.name,
-            "agent": self.cfg.agent.name(),
-            "updates": self.sac.updates,
-            "due": self.due,
-            "causal": self.causal,
-            "episodes": self.episodes,
-            "running": self.running,
-            "finished": self.finished,
-            "row": self.row,
-            "sums": self.sums,
-            "counts": self.counts,
-            "rngs": {
-                "actions": rng_state(&self.action_rng),
-                "replay": rng_state(&self.replay_rng),
-                "noise": rng_state(&self.noise.rng),
+        let state = RunState {
+            env_steps: step,
+            name: self.cfg.name.clone(),
+            agent: self.cfg.agent,
+            rngs: Rngs {
+                actions: RngState::of(&self.action_rng),
+                replay: RngState::of(&self.replay_rng),
+                noise: RngState::of(&self.noise.rng),
+                act_noise: None,
             },
-        });
-        checkpoint::save(&run.path, step, &files, &state, self.cfg.train.keep_checkpoints)?;
-        checkpoint::prune_replays(&run.path, step)
+            time: self.time.saved(),
+            mode: SacState {
+                updates: self.sac.updates,
+                due: self.due,
+                causal: self.causal.clone(),
+                open: self.open.clone(),
+                row: self.row.clone(),
+                sums: self.sums.clone(),
+                counts: self.counts.clone(),
+                summed: None,
+                last_eval: self.last_eval.clone(),
+            },
+        };
+        checkpoint::save(&run.path, step, &files, &state.to_json()?, self.cfg.train.keep_checkpoints)?;
+        checkpoint::prune_replays(&run.path, step)?;
+        self.time.add(Phase::Checkpoint, started);
+        Ok(())
     }
 
     /// Continue from the latest checkpoint of `run`: [`StateRun::checkpoint`] read back, and
     /// every env copy reset to its open episode's seed and replayed to the observation it had.
     fn restore(&mut self, run: &RunDir) -> Result<()> {
         let dir = checkpoint::latest(&run.path)?;
-        let state = checkpoint::read_state(&dir)?;
-        let field = |k: &str| {
-            state.get(k).cloned().ok_or_else(|| Error::Msg(format!("{}: state.json has no {k}", dir.display())))
-        };
-        let parse = |k: &str| -> Result<serde_json::Value> { field(k) };
-        let bad = |e: serde_json::Error| Error::Msg(format!("{}: {e}", dir.display()));
+        let state = RunState::<SacState>::read(&dir)?;
         self.sac.restore(&|name| checkpoint::read(&dir, name), &dir)?;
-        self.sac.updates = serde_json::from_value(parse("updates")?).map_err(bad)?;
-        self.env_steps = serde_json::from_value(parse("env_steps")?).map_err(bad)?;
-        self.due = serde_json::from_value(parse("due")?).map_err(bad)?;
-        self.causal = serde_json::from_value(parse("causal")?).map_err(bad)?;
-        self.episodes = serde_json::from_value(parse("episodes")?).map_err(bad)?;
-        (self.running, self.finished) = (numbers(&parse("running")?), numbers(&parse("finished")?));
-        (self.row, self.sums) = (row_of(&parse("row")?), row_of(&parse("sums")?));
-        self.counts = match state.get("counts") {
-            Some(counts) => row_of(counts),
-            // Checkpoints from before per-key counts: every key was logged by every update.
-            None => {
-                let summed: f64 = serde_json::from_value(parse("summed")?).map_err(bad)?;
-                self.sums.keys().map(|k| (k.clone(), summed)).collect()
-            }
+        let m = state.mode;
+        (self.env_steps, self.time) = (state.env_steps, state.time);
+        (self.sac.updates, self.due, self.causal, self.open) = (m.updates, m.due, m.causal, m.open);
+        (self.row, self.last_eval) = (m.row, m.last_eval);
+        self.counts = match m.summed {
+            Some(summed) if m.counts.is_empty() => m.sums.keys().map(|k| (k.clone(), summed)).collect(),
+            _ => m.counts,
         };
-        let rngs = parse("rngs")?;
-        self.action_rng = rng_from_state(&rngs["actions"])?;
-        self.replay_rng = rng_from_state(&rngs["replay"])?;
-        self.noise.rng = rng_from_state(&rngs["noise"])?;
+        self.sums = m.sums;
+        let r = &state.rngs;
+        (self.action_rng, self.replay_rng, self.noise.rng) = (r.actions.rng()?, r.replay.rng()?, r.noise.rng()?);
         let (s_dim, a_dim) = dims(&self.spec)?;
         self.replay = TransitionReplay::load(&checkpoint::replay_path(&run.path, self.env_steps), s_dim, a_dim)?;
         if dir.join("causal_buffer.safetensors").exists() {
@@ -434,12 +456,12 @@ impl<'a> StateRun<'a> {
                 Some(t) => t.to_vec2::<f32>()?,
                 None => Vec::new(),
             };
-            let obs = self.env.restore(i, self.seeds.env + i as u64, self.episodes[i], &actions)?;
+            let episode = self.open.episodes[i];
+            let obs = self.env.restore(i, self.seeds.env + i as u64, episode, &actions)?;
             if obs.to_vec1::<f32>()? != saved.get(i)?.to_vec1::<f32>()? {
                 return Err(Error::Msg(format!(
-                    "resume: env copy {i} did not come back to the state it was at ({} actions into episode {}); the task is not deterministic given its seed, so this run cannot resume exactly",
+                    "resume: env copy {i} did not come back to the state it was at ({} actions into episode {episode}); the task is not deterministic given its seed, so this run cannot resume exactly",
                     actions.len(),
-                    self.episodes[i]
                 )));
             }
             self.open_actions[i] = actions;
@@ -452,7 +474,9 @@ impl<'a> StateRun<'a> {
         let cfg = self.cfg;
         println!("run directory: {}", run.path.display());
         if cfg.eval.random_baseline && self.env_steps == 0 {
+            let started = Instant::now();
             let random = evaluate(&mut self.eval_env, &Policy::Random, cfg.eval.episodes, self.seeds.eval_env, false)?;
+            self.time.add(Phase::Eval, started);
             println!("random policy: {}", random.summary());
             random.log_into(&mut self.row, "random");
         }
@@ -463,14 +487,17 @@ impl<'a> StateRun<'a> {
                 println!("stopped by a signal at {} env steps; checkpoint written", self.env_steps);
                 return Ok(());
             }
+            let started = Instant::now();
             self.step()?;
+            self.time.add(Phase::Env, started);
             self.after_step(run)?;
         }
         match self.last_eval.take() {
             Some((step, summary)) if step == self.env_steps => println!("final evaluation: {summary}"),
             _ => {
-                let policy = Policy::Sac(&self.sac);
+                let (policy, started) = (Policy::Sac(&self.sac), Instant::now());
                 let e = evaluate(&mut self.eval_env, &policy, cfg.eval.episodes, self.seeds.eval_env, false)?;
+                self.time.add(Phase::Eval, started);
                 println!("final evaluation: {}", e.summary());
                 let mut last = Row::from([("env_steps".to_string(), self.env_steps as f64)]);
                 e.log_into(&mut last, "eval");
@@ -480,6 +507,7 @@ impl<'a> StateRun<'a> {
         self.checkpoint(run)?;
         let secs = self.start.elapsed().as_secs_f64();
         println!("done: {} env steps, {} updates in {secs:.0} s", self.env_steps, self.sac.updates);
+        println!("{}", self.time.summary());
         Ok(())
     }
 }
@@ -492,16 +520,4 @@ pub fn train(cfg: &Config, run: &mut RunDir, resume: bool) -> Result<()> {
         state_run.restore(run)?;
     }
     state_run.run(run)
-}
-
-/// A JSON array of numbers, `null` read as NaN.
-fn numbers(v: &serde_json::Value) -> Vec<f64> {
-    v.as_array().map(|a| a.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect()).unwrap_or_default()
-}
-
-/// A JSON object of numbers as a metrics row, `null` read as NaN.
-fn row_of(v: &serde_json::Value) -> Row {
-    v.as_object()
-        .map(|o| o.iter().map(|(k, x)| (k.clone(), x.as_f64().unwrap_or(f64::NAN))).collect())
-        .unwrap_or_default()
 }

@@ -6,17 +6,22 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value};
 
-/// Columns that time a run rather than compute it.
+/// Columns that time a run rather than compute it, besides the `time_<phase>_s` split.
 pub const WALL_CLOCK: &[&str] = &["wall_s", "updates_per_s", "env_steps_per_s"];
 
-/// The rows of a metrics file without the [`WALL_CLOCK`] columns.
+/// Whether a metrics column times the run rather than computes it.
+pub fn is_wall_clock(key: &str) -> bool {
+    WALL_CLOCK.contains(&key) || key.starts_with("time_")
+}
+
+/// The rows of a metrics file without the wall-clock columns ([`is_wall_clock`]).
 pub fn rows_of(path: &Path) -> Vec<Map<String, Value>> {
     std::fs::read_to_string(path)
         .unwrap_or_else(|e| panic!("{}: {e}", path.display()))
         .lines()
         .map(|l| {
             let mut row: Map<String, Value> = serde_json::from_str(l).unwrap();
-            row.retain(|k, _| !WALL_CLOCK.contains(&k.as_str()));
+            row.retain(|k, _| !is_wall_clock(k));
             row
         })
         .collect()
