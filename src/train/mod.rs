@@ -3,6 +3,7 @@
 pub mod causal_log;
 pub mod checkpoint;
 pub mod collect;
+pub mod curve_page;
 pub mod eval_run;
 pub mod evaluate;
 pub mod files;

@@ -178,51 +178,156 @@ pub fn gif(path: &Path, frames: &[RgbImage], delay_ms: u32) -> Result<()> {
     .map_err(|e| plot_error(path, e))
 }
 
-/// Small line charts, one per series, on a grid: `series` holds (name, points (x, y)).
-pub fn curves(path: &Path, x_label: &str, series: &[(String, Vec<(f64, f64)>)]) -> Result<()> {
+/// A named series of (x, y) points.
+pub type Series = (String, Vec<(f64, f64)>);
+
+/// A run's learning curves: the evaluation return on top, then the other series under
+/// headings. [`curve_page`] draws it.
+pub struct CurvePage {
+    /// The evaluation return's mean and mean ± std at each evaluation.
+    pub eval: Vec<BandPoint>,
+    /// The training episodes' mean return between rows.
+    pub train: Vec<(f64, f64)>,
+    /// The random policy's mean return, drawn dashed across the chart.
+    pub random: Option<f64>,
+    /// The evaluation success rate, where the task reports one.
+    pub success: Vec<(f64, f64)>,
+    /// (heading, panels), one small chart per series.
+    pub groups: Vec<(String, Vec<Series>)>,
+}
+
+const PANEL: (u32, u32) = (320, 210);
+const COLUMNS: usize = 4;
+const HEADLINE: u32 = 380;
+const HEADING: u32 = 30;
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+/// The range of `values` with a margin, a flat one widened so that it shows.
+fn padded(values: impl Iterator<Item = f64>) -> std::ops::Range<f64> {
+    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    let pad = if hi > lo { (hi - lo) * 0.05 } else { (lo.abs() * 0.1).max(1.0) };
+    (lo - pad)..(hi + pad)
+}
+
+/// The page of [`CurvePage`]: the return chart (with the success rate beside it where
+/// there is one), then each group's heading over its panels, four to a row.
+pub fn curve_page(path: &Path, x_label: &str, page: &CurvePage) -> Result<()> {
     ensure_font()?;
-    let series: Vec<&(String, Vec<(f64, f64)>)> = series.iter().filter(|(_, p)| !p.is_empty()).collect();
-    if series.is_empty() {
-        return Ok(());
-    }
-    let cols = 4usize.min(series.len());
-    let rows = series.len().div_ceil(cols);
-    let root = BitMapBackend::new(path, (320 * cols as u32, 220 * rows as u32)).into_drawing_area();
+    let width = PANEL.0 * COLUMNS as u32;
+    let rows = |panels: &[Series]| panels.len().div_ceil(COLUMNS) as u32;
+    let height = HEADLINE + page.groups.iter().map(|(_, p)| HEADING + PANEL.1 * rows(p)).sum::<u32>();
+    let root = BitMapBackend::new(path, (width, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
-    for (area, (name, points)) in root.split_evenly((rows, cols)).iter().zip(&series) {
-        let finite: Vec<(f64, f64)> = points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-        if finite.is_empty() {
-            continue;
-        }
-        let (x0, x1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.0), b.max(p.0)));
-        let (y0, y1) = finite.iter().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.1), b.max(p.1)));
-        // A flat series (a baseline logged once, a count that stays 0) gets a visible range.
-        let pad = if y1 > y0 { (y1 - y0) * 0.05 } else { (y0.abs() * 0.1).max(1.0) };
-        let mut chart = ChartBuilder::on(area)
-            .caption(name.as_str(), ("sans-serif", 16))
-            .margin(8)
-            .x_label_area_size(28)
-            .y_label_area_size(52)
-            .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+    let (top, mut rest) = root.split_vertically(HEADLINE);
+    if page.success.len() > 1 {
+        let (left, right) = top.split_horizontally(width * 2 / 3);
+        returns(&left, path, x_label, page)?;
+        panel(&right, path, x_label, &("eval_success".to_string(), page.success.clone()))?;
+    } else {
+        returns(&top, path, x_label, page)?;
+    }
+    for (heading, panels) in &page.groups {
+        let (head, below) = rest.split_vertically(HEADING);
+        head.draw(&Text::new(heading.clone(), (10, 6), ("sans-serif", 20).into_font()))
             .map_err(|e| plot_error(path, e))?;
-        chart
-            .configure_mesh()
-            .x_desc(x_label)
-            .x_labels(4)
-            .x_label_formatter(&|x| format!("{x:.0}"))
-            .light_line_style(WHITE)
-            .y_labels(5)
-            .label_style(("sans-serif", 11))
-            .draw()
-            .map_err(|e| plot_error(path, e))?;
-        if finite.len() == 1 {
-            chart
-                .draw_series(finite.iter().map(|&p| Circle::new(p, 3, BLUE.filled())))
-                .map_err(|e| plot_error(path, e))?;
+        let (grid, after) = below.split_vertically(PANEL.1 * rows(panels));
+        let cells = grid.split_evenly((rows(panels) as usize, COLUMNS));
+        for (area, series) in cells.iter().zip(panels) {
+            panel(area, path, x_label, series)?;
         }
-        chart.draw_series(LineSeries::new(finite, &BLUE)).map_err(|e| plot_error(path, e))?;
+        rest = after;
     }
     root.present().map_err(|e| plot_error(path, e))
+}
+
+/// The return chart: the evaluation mean over its ± std band, the training episodes'
+/// return, and the random policy's as a dashed line.
+fn returns(area: &Area, path: &Path, x_label: &str, page: &CurvePage) -> Result<()> {
+    let eval: Vec<BandPoint> =
+        page.eval.iter().copied().filter(|p| [p.x, p.mean, p.low, p.high].iter().all(|v| v.is_finite())).collect();
+    let train: Vec<(f64, f64)> = page.train.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let xs = eval.iter().map(|p| p.x).chain(train.iter().map(|p| p.0));
+    let (x0, x1) = xs.fold((f64::MAX, f64::MIN), |(a, b), x| (a.min(x), b.max(x)));
+    if x0 > x1 {
+        return Ok(());
+    }
+    let ys = eval.iter().flat_map(|p| [p.low, p.high]).chain(train.iter().map(|p| p.1)).chain(page.random);
+    let mut chart = ChartBuilder::on(area)
+        .caption("return", ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), padded(ys))
+        .map_err(|e| plot_error(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .light_line_style(WHITE)
+        .label_style(("sans-serif", 12))
+        .draw()
+        .map_err(|e| plot_error(path, e))?;
+    let band: Vec<(f64, f64)> =
+        eval.iter().map(|p| (p.x, p.high)).chain(eval.iter().rev().map(|p| (p.x, p.low))).collect();
+    chart.draw_series([Polygon::new(band, BLUE.mix(0.15).filled())]).map_err(|e| plot_error(path, e))?;
+    let legend =
+        |color: RGBColor| move |(x, y): (i32, i32)| PathElement::new([(x, y), (x + 18, y)], color.stroke_width(2));
+    chart
+        .draw_series(LineSeries::new(eval.iter().map(|p| (p.x, p.mean)), BLUE.stroke_width(2)).point_size(3))
+        .map_err(|e| plot_error(path, e))?
+        .label("evaluation (mean ± std)")
+        .legend(legend(BLUE));
+    if !train.is_empty() {
+        let grey = RGBColor(150, 150, 150);
+        chart
+            .draw_series(LineSeries::new(train, grey.stroke_width(1)))
+            .map_err(|e| plot_error(path, e))?
+            .label("training episodes")
+            .legend(legend(grey));
+    }
+    if let Some(r) = page.random {
+        chart
+            .draw_series(DashedLineSeries::new([(x0, r), (x1.max(x0 + 1.0), r)], 8, 6, RED.stroke_width(2)))
+            .map_err(|e| plot_error(path, e))?
+            .label("random policy")
+            .legend(legend(RED));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperLeft)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(|e| plot_error(path, e))
+}
+
+/// One small line chart of a series.
+fn panel(area: &Area, path: &Path, x_label: &str, (name, points): &Series) -> Result<()> {
+    let finite: Vec<(f64, f64)> = points.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+    let Some((x0, x1)) = finite.iter().map(|p| (p.0, p.0)).reduce(|(a, b), (x, _)| (a.min(x), b.max(x))) else {
+        return Ok(());
+    };
+    let mut chart = ChartBuilder::on(area)
+        .caption(name.as_str(), ("sans-serif", 16))
+        .margin(8)
+        .x_label_area_size(28)
+        .y_label_area_size(52)
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), padded(finite.iter().map(|p| p.1)))
+        .map_err(|e| plot_error(path, e))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .x_labels(4)
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .light_line_style(WHITE)
+        .y_labels(5)
+        .label_style(("sans-serif", 11))
+        .draw()
+        .map_err(|e| plot_error(path, e))?;
+    chart.draw_series(LineSeries::new(finite, &BLUE)).map_err(|e| plot_error(path, e))?;
+    Ok(())
 }
 
 /// One point of a curve with its interval.
@@ -244,8 +349,6 @@ pub fn bands(path: &Path, title: &str, axes: [&str; 2], series: &[(String, Vec<B
         return Ok(());
     }
     let (x0, x1) = points().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.x), b.max(p.x)));
-    let (y0, y1) = points().fold((f64::MAX, f64::MIN), |(a, b), p| (a.min(p.low), b.max(p.high)));
-    let pad = if y1 > y0 { (y1 - y0) * 0.05 } else { (y0.abs() * 0.1).max(1.0) };
     let root = BitMapBackend::new(path, (720, 440)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| plot_error(path, e))?;
     let mut chart = ChartBuilder::on(&root)
@@ -253,7 +356,7 @@ pub fn bands(path: &Path, title: &str, axes: [&str; 2], series: &[(String, Vec<B
         .margin(12)
         .x_label_area_size(36)
         .y_label_area_size(60)
-        .build_cartesian_2d(x0..x1.max(x0 + 1.0), (y0 - pad)..(y1 + pad))
+        .build_cartesian_2d(x0..x1.max(x0 + 1.0), padded(points().flat_map(|p| [p.low, p.high])))
         .map_err(|e| plot_error(path, e))?;
     chart
         .configure_mesh()
@@ -304,21 +407,35 @@ mod tests {
     use super::*;
 
     #[test]
-    fn curves_draw_a_single_point_and_a_flat_series() {
+    fn the_page_opens_with_the_return_band_and_the_random_line() {
         let path = std::env::temp_dir().join(format!("cip-curves-{}.png", std::process::id()));
-        let series = vec![
-            ("random_return".to_string(), vec![(2000.0, 21.9)]),
-            ("env_faults".to_string(), vec![(0.0, 0.0), (10.0, 0.0)]),
-            ("loss".to_string(), vec![(0.0, 3.0), (10.0, 1.0)]),
-        ];
-        curves(&path, "env steps", &series).unwrap();
+        let eval = (0..5)
+            .map(|i| {
+                let x = 1000.0 * i as f64;
+                BandPoint { x, mean: 10.0 * i as f64, low: 10.0 * i as f64 - 4.0, high: 10.0 * i as f64 + 4.0 }
+            })
+            .collect();
+        let loss: Series = ("loss".into(), vec![(0.0, 3.0), (10.0, 1.0)]);
+        let page = CurvePage {
+            eval,
+            train: vec![(500.0, 2.0), (2500.0, 15.0)],
+            random: Some(5.0),
+            success: Vec::new(),
+            groups: vec![("world model".into(), vec![loss.clone(); 5])],
+        };
+        curve_page(&path, "env steps", &page).unwrap();
         let img = image::open(&path).unwrap().to_rgb8();
         std::fs::remove_file(&path).ok();
-        // The single point is drawn: its panel (the first of four) holds blue pixels.
-        let blue = (0..320)
-            .flat_map(|x| (0..220).map(move |y| (x, y)))
-            .filter(|&(x, y)| img.get_pixel(x, y).0 == [0, 0, 255])
-            .count();
-        assert!(blue > 0, "the single-point series left its panel empty");
+        // The headline, then one heading over two rows of panels (five panels, four a row).
+        assert_eq!(img.dimensions(), (4 * PANEL.0, HEADLINE + HEADING + 2 * PANEL.1));
+        // Lines are anti-aliased: count the pixels near each pure colour.
+        let count = |rgb: [i32; 3], ys: std::ops::Range<u32>| {
+            let near = |p: [u8; 3]| p.iter().zip(rgb).all(|(&c, want)| (c as i32 - want).abs() < 110);
+            ys.flat_map(|y| (0..img.width()).map(move |x| (x, y))).filter(|&(x, y)| near(img.get_pixel(x, y).0)).count()
+        };
+        assert!(count([255, 0, 0], 0..HEADLINE) > 50, "the dashed random line is in the headline");
+        assert!(count([0, 0, 255], 0..HEADLINE) > 50, "and the evaluation mean");
+        let below = count([0, 0, 255], HEADLINE..img.height());
+        assert!(below > 50, "the panels below are drawn: {below}");
     }
 }

@@ -246,22 +246,12 @@ impl RunDir {
             .write(step as i64, &[(name, Summary::Png { width: image.width(), height: image.height(), png: &png })])
     }
 
-    /// `plots/learning_curves.png`: every logged quantity against env steps.
+    /// `plots/learning_curves.png`: the return first, then the other curves by group.
     fn plot(&self) -> Result<()> {
         let dir = self.path.join("plots");
         std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
-        let skip = ["env_steps", "updates", "wall_s", "skipped"];
-        let mut names: Vec<&String> =
-            self.rows.iter().flat_map(|r| r.keys()).filter(|k| !skip.contains(&k.as_str())).collect();
-        names.sort();
-        names.dedup();
-        let series: Vec<(String, Vec<(f64, f64)>)> = names
-            .iter()
-            .map(|n| {
-                ((*n).clone(), self.rows.iter().filter_map(|r| Some((*r.get("env_steps")?, *r.get(*n)?))).collect())
-            })
-            .collect();
-        crate::train::plots::curves(&dir.join("learning_curves.png"), "env steps", &series)
+        let page = crate::train::curve_page::page(&self.rows);
+        crate::train::plots::curve_page(&dir.join("learning_curves.png"), "env steps", &page)
     }
 }
 
