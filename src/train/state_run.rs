@@ -156,7 +156,8 @@ struct StateRun<'a> {
     last_eval: Option<(u64, String)>,
     /// Where the run's wall time has gone, earlier processes included.
     time: Timings,
-    start: Instant,
+    /// When this process started on the run, and the env steps then.
+    start: (Instant, u64),
 }
 
 impl<'a> StateRun<'a> {
@@ -196,7 +197,7 @@ impl<'a> StateRun<'a> {
             counts: Row::new(),
             last_eval: None,
             time: Timings::default(),
-            start: Instant::now(),
+            start: (Instant::now(), 0),
             spec,
             seeds,
         })
@@ -310,11 +311,11 @@ impl<'a> StateRun<'a> {
         let steps = self.env_steps;
         self.row.insert("env_steps".into(), steps as f64);
         self.row.insert("updates".into(), self.sac.updates as f64);
-        self.row.insert("wall_s".into(), self.start.elapsed().as_secs_f64());
+        self.row.insert("wall_s".into(), self.start.0.elapsed().as_secs_f64());
         self.time.log_into(&mut self.row);
         let get = |k: &str| self.row.get(k).map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
         let success = self.row.get("eval_success").map(|s| format!(" | eval success {s:.2}")).unwrap_or_default();
-        let rate = steps as f64 / self.start.elapsed().as_secs_f64();
+        let rate = (steps - self.start.1) as f64 / self.start.0.elapsed().as_secs_f64();
         println!(
             "env steps {steps:>8}/{} | updates {:>7} | return {} | eval {}{success} | {rate:.0} steps/s",
             self.cfg.train.env_steps,
@@ -445,6 +446,7 @@ impl<'a> StateRun<'a> {
         self.restore_envs(&checkpoint::read(&dir, "episodes")?)?;
         causal_log::truncate(&run.path, self.env_steps)?;
         println!("resumed from {} ({} env steps, {} updates)", dir.display(), self.env_steps, self.sac.updates);
+        self.start = (Instant::now(), self.env_steps);
         Ok(())
     }
 
@@ -505,7 +507,7 @@ impl<'a> StateRun<'a> {
             }
         }
         self.checkpoint(run)?;
-        let secs = self.start.elapsed().as_secs_f64();
+        let secs = self.start.0.elapsed().as_secs_f64();
         println!("done: {} env steps, {} updates in {secs:.0} s", self.env_steps, self.sac.updates);
         println!("{}", self.time.summary());
         Ok(())
