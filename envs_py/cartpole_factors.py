@@ -61,6 +61,8 @@ OPTIONS = {
     "distractor_pushes": Option("hidden", ("hidden", "shown")),
     # For fault-tolerance tests: raise RuntimeError at this step of every episode (0: never).
     "fault_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
+    # And: a NaN reward at this step of every episode (0: never), as a diverged simulator gives.
+    "nan_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
     "seed": Option(None),
     "render_mode": render_mode(),
 }
@@ -250,6 +252,7 @@ class CartpoleFactors(gym.Env):
             raise RuntimeError(f"{self.name}: injected fault at step {self.t + 1}")
         if action not in (0, 1):
             raise ValueError(f"{self.name}: action must be 0 or 1, got {action}")
+        diverges = self.t + 1 == self.opts["nan_at_step"]
         reward, terminated, truncated = 0.0, False, False
         for _ in range(self.action_repeat):
             self.main.step(action)
@@ -268,7 +271,7 @@ class CartpoleFactors(gym.Env):
                 break
         self.light = action
         self.last_obs = self._draw()
-        return self.last_obs, reward, terminated, truncated, self._info()
+        return self.last_obs, float("nan") if diverges else reward, terminated, truncated, self._info()
 
     def render(self):
         return self.last_obs if self.render_mode == "rgb_array" else None

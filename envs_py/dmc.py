@@ -58,6 +58,9 @@ PIXEL_OPTIONS = {
 
 STATE_OPTIONS = {
     "action_repeat": Option(1, check=positive_int()),
+    # For fault-tolerance tests: a NaN observation and reward at this step of every episode
+    # (0: never), as a simulator that diverged returns.
+    "nan_at_step": Option(0, check=(lambda v: isinstance(v, int) and v >= 0, "an integer >= 0")),
     "seed": Option(None),
     "render_mode": render_mode(),
 }
@@ -254,11 +257,15 @@ class DMCState(_DMCBase):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         self._seed(seed)
+        self.t = 0
         return self._flat(self.env.reset()), {"factors": self._factors()}
 
     def step(self, action):
         ts, reward, terminated, truncated = self._repeat(action, lambda: 0.0)
-        return self._flat(ts), float(reward), terminated, truncated, {"factors": self._factors()}
+        obs, self.t = self._flat(ts), self.t + 1
+        if self.t == self.opts["nan_at_step"]:
+            obs, reward = np.full_like(obs, np.nan), float("nan")
+        return obs, float(reward), terminated, truncated, {"factors": self._factors()}
 
     def render(self):
         if self.render_mode != "rgb_array":

@@ -17,11 +17,13 @@ back mid-episode (a resumed run does this). A worker that dies is reported with 
 code (``WorkerDied``), and never waited on forever.
 
 Faults: an exception inside ``env.step`` (MuJoCo's PhysicsError, say; not ValueError or
-TypeError, which mean a bad action) ends that episode
-instead of the run. The worker rebuilds its environment, resets it with a seed derived from
-the failed episode's, and reports the step as truncated with ``infos[i]["env_error"]``
-holding the task, the worker, the last reset seed and the traceback. Exceptions at construction or reset still
-raise ``EnvError`` in the parent.
+TypeError, which mean a bad action), or a NaN or infinity in the observation or reward it
+returns, ends that episode instead of the run. The worker rebuilds its environment, resets it
+with a seed derived from the failed episode's, and reports the step as truncated with
+``infos[i]["env_error"]`` holding the task, the worker, the last reset seed, the step of the
+episode and the traceback (or what was not finite). The non-finite values themselves never
+leave the worker: the step reports the last finite observation and a reward of 0.
+Exceptions at construction or reset still raise ``EnvError`` in the parent.
 """
 
 import multiprocessing as mp
@@ -62,6 +64,24 @@ def episode_seed(seed: int | None, episode: int) -> int | None:
     return None if seed is None else seed + 1_000_003 * episode
 
 
+class NonFinite(ArithmeticError):
+    """An env step returned a NaN or infinity: a simulator that diverged."""
+
+
+def _checked_step(env, action):
+    """``env.step(action)``, raising ``NonFinite`` where the observation or reward is not finite."""
+    obs, reward, terminated, truncated, info = env.step(action)
+    bad = []
+    if not np.isfinite(reward):
+        bad.append(f"reward {reward}")
+    values = np.asarray(obs)
+    if values.dtype.kind == "f" and not np.isfinite(values).all():
+        bad.append(f"{int((~np.isfinite(values)).sum())} of {values.size} observation values")
+    if bad:
+        raise NonFinite(" and ".join(bad) + " not finite")
+    return obs, reward, terminated, truncated, info
+
+
 def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     import signal
 
@@ -100,7 +120,7 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
-    seed, episode, last_obs = None, 0, None
+    seed, episode, t, last_obs = None, 0, 0, None
     while True:
         try:
             cmd, arg = conn.recv()
@@ -108,12 +128,13 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
             return  # the parent is gone (closed, or killed): nothing to report to
         try:
             if cmd == "reset":
-                seed, episode = arg, 0
+                seed, episode, t = arg, 0, 0
                 obs, info = env.reset(seed=arg)
                 slots[index] = last_obs = obs
                 conn.send(("ok", info))
             elif cmd == "restore":
                 seed, episode, actions = arg
+                t = len(actions)
                 obs, info = env.reset(seed=episode_seed(seed, episode))
                 for a in actions:
                     obs, _, terminated, truncated, info = env.step(a)
@@ -124,20 +145,21 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
                 slots[index] = last_obs = obs
                 conn.send(("ok", info))
             elif cmd == "step":
+                t += 1
                 try:
-                    obs, reward, terminated, truncated, info = env.step(arg)
+                    obs, reward, terminated, truncated, info = _checked_step(env, arg)
                 except (ValueError, TypeError):
                     raise  # a bad action is the caller's bug, not an env fault
-                except Exception:
-                    message = (
-                        f"{name} (worker {index}, reset seed {seed}, episode {episode} since): {traceback.format_exc()}"
-                    )
+                except Exception as e:
+                    what = f"{e}\n" if isinstance(e, NonFinite) else traceback.format_exc()
+                    where = f"worker {index}, reset seed {seed}, episode {episode} since, step {t} of it"
+                    message = f"{name} ({where}): {what}"
                     try:
                         env.close()
                     except Exception:
                         pass
                     env = make(name, **kwargs)
-                    episode += 1
+                    episode, t = episode + 1, 0
                     new_obs, reset_info = env.reset(seed=episode_seed(seed, episode))
                     info = {
                         "env_error": message,
@@ -150,7 +172,7 @@ def _worker(index: int, name: str, kwargs: dict, conn) -> None:
                     conn.send(("ok", (0.0, False, True, info)))
                     continue
                 if terminated or truncated:
-                    episode += 1
+                    episode, t = episode + 1, 0
                     info = dict(info, final_obs=np.asarray(obs).copy(), final_factors=info.get("factors"))
                     obs, reset_info = env.reset(seed=episode_seed(seed, episode))
                     info["reset_factors"] = reset_info.get("factors")

@@ -318,3 +318,34 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
     assert_eq!(rows(&fresh), a, "started afresh on one thread, it is the same run");
     std::fs::remove_dir_all(base).ok();
 }
+
+#[test]
+fn a_simulator_that_returns_nan_costs_episodes_not_the_run() {
+    let dir = std::env::temp_dir().join(format!("cip-sac-nan-{}", std::process::id()));
+    // Every episode of either copy returns a NaN observation and reward at its 100th step.
+    let nan = ["--set", "env.options.nan_at_step=100", "--set", "train.env_steps=1000"];
+    let out = tiny_state_run(&dir).args(nan).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    let warnings: Vec<&str> = stderr.lines().filter(|l| l.starts_with("warning: env fault ")).collect();
+    assert!(
+        warnings.iter().all(|w| w.contains("dmc_state/cartpole_swingup") && w.contains("step 100 of it")),
+        "{stderr}"
+    );
+    let rows = rows(&dir);
+    let last = rows.iter().rev().find_map(|r| r.get("env_faults")).and_then(|v| v.as_f64()).unwrap();
+    // Two copies, 500 steps each: five faults apiece in training; the evaluations' faults
+    // are warned about too, and not counted against the run.
+    assert_eq!(last, 10.0, "{rows:?}");
+    assert!(warnings.len() > 10, "{stderr}");
+    // Nothing non-finite reached the learner: no update metric is null.
+    for row in rows.iter().filter(|r| r.contains_key("critic_loss")) {
+        assert!(row.values().all(|v| v.is_number()), "{row:?}");
+    }
+    // A run whose simulator keeps failing stops, naming the limit.
+    let out = tiny_state_run(&dir).args(nan).args(["--set", "train.max_env_faults=3"]).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("4 env faults, more than train.max_env_faults = 3"), "{stderr}");
+    std::fs::remove_dir_all(dir).ok();
+}

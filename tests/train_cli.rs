@@ -82,6 +82,14 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
         .file_name()
         .to_string_lossy()
         .starts_with("events.out.tfevents")));
+    // A NaN reward is a fault too: it ends the episode, and no loss sees it.
+    let out = train(&dir, &["--set", "env.options.nan_at_step=6"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success() && stderr.contains("step 6 of it): reward nan not finite"), "{stderr}");
+    let rows = rows(&dir);
+    let updates = rows.iter().filter(|r| r.contains_key("recon"));
+    assert!(updates.clone().count() > 0 && updates.clone().all(|r| r.values().all(|v| v.is_number())), "{rows:?}");
+    assert!(rows.last().unwrap()["env_faults"].as_f64().unwrap() > 0.0);
     // The probe collects with the run's env options: probe a run without injected faults.
     assert!(train(&dir, &[]).status.success());
     let probe =

@@ -437,3 +437,23 @@ def test_an_env_exception_ends_the_episode_and_the_worker_goes_on():
     _obs, r, _term, trunc, infos = vec.step([0, 1])  # the rebuilt env steps on
     assert not any(trunc) and r[0] > 0
     vec.close()
+
+
+def test_a_nan_from_the_simulator_is_a_fault_that_never_reaches_the_learner():
+    vec = envs_py.make_vector("dmc_state/cartpole_swingup", 2, nan_at_step=4)
+    first, _ = vec.reset(seed=0)
+    last = first
+    for _ in range(1, 4):
+        last, r, _, trunc, infos = vec.step(np.zeros((2, 1), np.float32))
+        assert not any(trunc) and not any("env_error" in i for i in infos)
+    obs, r, _, trunc, infos = vec.step(np.zeros((2, 1), np.float32))
+    assert all(trunc) and all(r == 0.0)
+    message = infos[0]["env_error"]
+    assert "dmc_state/cartpole_swingup" in message and "step 4 of it" in message, message
+    assert "reward nan and 5 of 5 observation values not finite" in message, message
+    # What the learner sees is finite: the episode's last good observation, then a new one.
+    np.testing.assert_array_equal(infos[0]["final_obs"], last[0])
+    assert np.isfinite(obs).all() and not np.array_equal(obs[0], last[0])
+    *_, trunc, infos = vec.step(np.zeros((2, 1), np.float32))
+    assert not any(trunc) and not any("env_error" in i for i in infos)
+    vec.close()

@@ -73,6 +73,9 @@ documented! {
         pub checkpoint_every: usize [AtLeast(1.0)],
         /// Checkpoints kept, the newest; the replay is kept beside the latest only.
         pub keep_checkpoints: usize [AtLeast(1.0)],
+        /// Env faults a run survives: each (an exception in the simulator, or a NaN or
+        /// infinity it returned) ends its episode and rebuilds the env; one more stops the run.
+        pub max_env_faults: usize [Any],
         /// Where the networks run: `cpu`, `cuda` (the first GPU) or `cuda:N`.
         pub device: DeviceSpec [Any],
     }
@@ -92,6 +95,7 @@ impl Default for TrainConfig {
             log_every: 1000,
             checkpoint_every: 50_000,
             keep_checkpoints: 3,
+            max_env_faults: 100,
             device: DeviceSpec::Cpu,
         }
     }

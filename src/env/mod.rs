@@ -129,8 +129,9 @@ pub struct VecStep {
     pub factors: Vec<Factors>,
     pub final_obs: Vec<Option<Tensor>>,
     pub final_factors: Vec<Option<Factors>>,
-    /// Where copy i's env raised inside `step` and was rebuilt: the message (task, worker,
-    /// seed, traceback). That step counts as truncated.
+    /// Where copy i's env raised inside `step`, or returned a NaN or infinity, and was
+    /// rebuilt: the message (task, worker, seed, step, traceback or what was not finite).
+    /// That step counts as truncated, with the last finite observation and a reward of 0.
     pub errors: Vec<Option<String>>,
     /// `info["success"]` of copy i's step, where the task reports one (Meta-World).
     pub success: Vec<Option<bool>>,

@@ -10,6 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::python::PyVecEnv;
 use crate::env::VecEnv;
 use crate::error::{Error, Result};
+use crate::train::faults::EnvFaults;
 use crate::train::replay::SequenceReplay;
 use crate::train::run_state::Episodes;
 
@@ -22,7 +23,7 @@ fn frames(obs: &Tensor) -> Result<Vec<Vec<u8>>> {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct CollectorState {
     pub env_steps: u64,
-    pub faults: u64,
+    pub faults: EnvFaults,
     pub first: Vec<bool>,
     #[serde(flatten)]
     pub open: Episodes,
@@ -37,25 +38,33 @@ pub struct Collector {
     open: Episodes,
     /// Env steps so far (agent steps times action repeat, summed over copies).
     pub env_steps: u64,
-    /// Env exceptions survived so far (each ended an episode; the env was rebuilt).
-    pub faults: u64,
+    /// Env faults survived so far, and how many the run may survive (`train.max_env_faults`).
+    pub faults: EnvFaults,
+    max_faults: usize,
 }
 
 impl Collector {
     /// Reset every copy (copy i with seed + i) and open its first episode in `replay`.
-    pub fn new(mut env: PyVecEnv, seed: u64, replay: &mut SequenceReplay) -> Result<Self> {
+    pub fn new(mut env: PyVecEnv, seed: u64, replay: &mut SequenceReplay, max_faults: usize) -> Result<Self> {
         let (obs, _) = env.reset(Some(seed))?;
         for (i, f) in frames(&obs)?.iter().enumerate() {
             replay.start_episode(i, f)?;
         }
         let n = env.num_envs();
-        Ok(Collector { env, obs, first: vec![true; n], open: Episodes::new(n), env_steps: 0, faults: 0 })
+        let faults = EnvFaults::default();
+        Ok(Collector { env, obs, first: vec![true; n], open: Episodes::new(n), env_steps: 0, faults, max_faults })
     }
 
     /// Put every copy of a fresh `env` back where `state` left it: reset it with its
     /// current episode's seed and replay that episode's actions, as `replay` holds them.
     /// The frame reached must equal the replay's last one.
-    pub fn resume(mut env: PyVecEnv, seed: u64, state: CollectorState, replay: &SequenceReplay) -> Result<Self> {
+    pub fn resume(
+        mut env: PyVecEnv,
+        seed: u64,
+        state: CollectorState,
+        replay: &SequenceReplay,
+        max_faults: usize,
+    ) -> Result<Self> {
         env.reset(Some(seed))?;
         let mut rows = Vec::new();
         for (i, &episode) in state.open.episodes.iter().enumerate() {
@@ -79,6 +88,7 @@ impl Collector {
             open: state.open,
             env_steps: state.env_steps,
             faults: state.faults,
+            max_faults,
         })
     }
 
@@ -91,18 +101,22 @@ impl Collector {
         }
     }
 
-    /// Step every copy with `actions` (n, A) and record the transitions. An env that raised
-    /// ends its episode there (truncated) and goes on rebuilt; the fault is logged.
+    /// Step every copy with `actions` (n, A) and record the transitions. A copy whose env
+    /// faulted ends its episode there, without the faulted step, and goes on rebuilt.
     pub fn step(&mut self, actions: &Tensor, replay: &mut SequenceReplay) -> Result<()> {
         let out = self.env.step(actions)?;
+        let at = format!("at {} env steps", self.env_steps);
+        self.faults.record(&out, &at, Some(self.max_faults))?;
         let next = frames(&out.obs)?;
         for i in 0..next.len() {
+            if out.errors[i].is_some() {
+                self.open.abandon(i);
+                self.first[i] = true;
+                replay.start_episode(i, &next[i])?;
+                continue;
+            }
             let action = actions.get(i)?.to_vec1::<f32>()?;
             let done = out.terminated[i] || out.truncated[i];
-            if let Some(message) = &out.errors[i] {
-                self.faults += 1;
-                eprintln!("warning: environment fault, episode ended and env rebuilt: {}", message.trim_end());
-            }
             let last = match &out.final_obs[i] {
                 Some(f) if done => f.flatten_all()?.to_vec1::<u8>()?,
                 _ => next[i].clone(),

@@ -16,6 +16,7 @@ use crate::env::python::PyVecEnv;
 use crate::env::{random_actions, VecEnv};
 use crate::error::Result;
 use crate::nn::noise::Noise;
+use crate::train::faults::EnvFaults;
 use crate::train::plots::{self, Labels};
 use crate::train::run_dir::Row;
 use crate::world_model::model::WorldModel;
@@ -92,7 +93,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
     let (mut returns, mut successes) = (Vec::with_capacity(episodes), Vec::new());
     let mut recording = record.then(|| Recording { frames: Vec::new(), states: Vec::new(), done: false });
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let mut noise = Noise::new(seed);
+    let (mut noise, mut faults) = (Noise::new(seed), EnvFaults::default());
     let mut filter = match policy {
         Policy::Agent { wm, .. } => Some(OnlineFilter::new(wm, n, wm.device())?),
         Policy::Random | Policy::Sac(_) => None,
@@ -121,6 +122,9 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
             }
         };
         let out = env.step(&actions)?;
+        // An episode cut short by a fault (often a policy that drove the simulator to
+        // diverge) ends there with the return it had: it is warned about, not replayed.
+        faults.record(&out, "in evaluation", None)?;
         for i in 0..n {
             first[i] = out.terminated[i] || out.truncated[i];
             if quota[i] == 0 {

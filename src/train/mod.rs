@@ -6,6 +6,7 @@ pub mod collect;
 pub mod curve_page;
 pub mod eval_run;
 pub mod evaluate;
+pub mod faults;
 pub mod files;
 pub mod pixel_run;
 pub mod plots;

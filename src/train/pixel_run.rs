@@ -148,7 +148,7 @@ impl Start {
     fn fresh(cfg: &Config, spec: &EnvSpec, env: PyVecEnv, seeds: &Seeds) -> Result<Self> {
         let t = &cfg.train;
         let mut replay = SequenceReplay::new(&spec.obs_shape, spec.action.dim(), t.replay_capacity);
-        let collector = Collector::new(env, seeds.env, &mut replay)?;
+        let collector = Collector::new(env, seeds.env, &mut replay, t.max_env_faults)?;
         let next_eval = if cfg.eval.every == 0 { u64::MAX } else { cfg.eval.every as u64 };
         let counters = Counters {
             updates: 0,
@@ -164,13 +164,13 @@ impl Start {
     /// online filter restored from it.
     fn resumed(
         run: &RunDir,
+        cfg: &Config,
         spec: &EnvSpec,
         env: PyVecEnv,
-        seeds: &Seeds,
         learner: &mut PixelLearner,
         filter: Option<&mut OnlineFilter>,
     ) -> Result<Self> {
-        let dir = checkpoint::latest(&run.path)?;
+        let (dir, seeds) = (checkpoint::latest(&run.path)?, Seeds::new(cfg.seed));
         let state = RunState::<PixelState>::read(&dir)?;
         learner.restore_weights(&dir)?;
         learner.restore_training_state(&dir)?;
@@ -187,7 +187,7 @@ impl Start {
             &spec.obs_shape,
             spec.action.dim(),
         )?;
-        let collector = Collector::resume(env, seeds.env, collector, &replay)?;
+        let collector = Collector::resume(env, seeds.env, collector, &replay, cfg.train.max_env_faults)?;
         let r = &state.rngs;
         let act_noise = r.act_noise.as_ref().ok_or_else(|| {
             Error::Msg(format!("{}: state.json has no rngs.act_noise; it is not a pixel run's", dir.display()))
@@ -246,7 +246,7 @@ impl<'a> PixelRun<'a> {
         };
         let mut filter = learner.ac.as_ref().map(|_| OnlineFilter::new(&learner.wm.model, n, &device)).transpose()?;
         let start = if resume {
-            Start::resumed(run, &spec, env, &seeds, &mut learner, filter.as_mut())?
+            Start::resumed(run, cfg, &spec, env, &mut learner, filter.as_mut())?
         } else {
             Start::fresh(cfg, &spec, env, &seeds)?
         };
@@ -397,7 +397,7 @@ impl<'a> PixelRun<'a> {
             self.time.add(Phase::Eval, eval_started);
         }
         row.insert("env_steps".into(), steps as f64);
-        row.insert("env_faults".into(), self.collector.faults as f64);
+        row.insert("env_faults".into(), self.collector.faults.0 as f64);
         row.insert("updates".into(), self.counters.updates as f64);
         row.insert("updates_per_s".into(), updates_per_s);
         // Env steps per second of wall time since the last row, collection and updates both.

@@ -55,6 +55,13 @@ impl Episodes {
         }
     }
 
+    /// Copy `i`'s episode was cut short by an env fault: its return is not one to report,
+    /// and the copy's next episode begins.
+    pub fn abandon(&mut self, i: usize) {
+        self.returns[i] = 0.0;
+        self.episodes[i] += 1;
+    }
+
     /// The mean return of the episodes finished since the last call, if any finished.
     pub fn take_mean_return(&mut self) -> Option<f64> {
         let done = std::mem::take(&mut self.finished);

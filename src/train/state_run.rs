@@ -28,6 +28,7 @@ use crate::nn::store::restore;
 use crate::train::causal_log::{self, Discovery};
 use crate::train::checkpoint;
 use crate::train::evaluate::{evaluate, Policy};
+use crate::train::faults::EnvFaults;
 use crate::train::run_dir::{Row, RunDir};
 use crate::train::run_state::{Episodes, Rngs, RunState};
 use crate::train::seeds::Seeds;
@@ -109,6 +110,8 @@ struct SacState {
     causal: CausalStructure,
     #[serde(flatten)]
     open: Episodes,
+    #[serde(default)]
+    faults: EnvFaults,
     /// The next metrics row, and the sums and counts of the update metrics since the last one.
     #[serde(with = "crate::nan_json::map")]
     row: Row,
@@ -143,6 +146,7 @@ struct StateRun<'a> {
     due: Schedule,
     /// Each copy's episode and return so far, and the returns ended since the last row.
     open: Episodes,
+    faults: EnvFaults,
     /// The env-space actions of each copy's open episode: with the episode's index, what
     /// puts the copy back mid-episode on resume (an episode is a function of its seed and
     /// actions).
@@ -191,6 +195,7 @@ impl<'a> StateRun<'a> {
             env_steps: 0,
             due,
             open: Episodes::new(cfg.env.num_envs),
+            faults: EnvFaults::default(),
             open_actions: vec![Vec::new(); cfg.env.num_envs],
             row: Row::new(),
             sums: Row::new(),
@@ -214,16 +219,24 @@ impl<'a> StateRun<'a> {
         host_actions(rows, n, a_dim)
     }
 
-    /// One step of every copy: its transitions into the replay and the causal buffer.
+    /// One step of every copy: its transitions into the replay and the causal buffer. A copy
+    /// whose env faulted ends its episode there, without the faulted step, and goes on rebuilt.
     fn step(&mut self) -> Result<()> {
         let actions = self.act()?;
         let env_actions = self.spec.action.from_unit(&actions)?;
         let out = self.env.step(&env_actions)?;
+        let at = format!("at {} env steps", self.env_steps);
+        self.faults.record(&out, &at, Some(self.cfg.train.max_env_faults))?;
         let (s, a, s_next) = (self.obs.to_vec2::<f32>()?, actions.to_vec2::<f32>()?, out.obs.to_vec2::<f32>()?);
         for (open, row) in self.open_actions.iter_mut().zip(env_actions.to_vec2::<f32>()?) {
             open.push(row);
         }
         for i in 0..self.cfg.env.num_envs {
+            if out.errors[i].is_some() {
+                self.open.abandon(i);
+                self.open_actions[i].clear();
+                continue;
+            }
             let done = out.terminated[i] || out.truncated[i];
             let last = match &out.final_obs[i] {
                 Some(f) if done => f.to_vec1::<f32>()?,
@@ -311,6 +324,7 @@ impl<'a> StateRun<'a> {
         let steps = self.env_steps;
         self.row.insert("env_steps".into(), steps as f64);
         self.row.insert("updates".into(), self.sac.updates as f64);
+        self.row.insert("env_faults".into(), self.faults.0 as f64);
         self.row.insert("wall_s".into(), self.start.0.elapsed().as_secs_f64());
         self.time.log_into(&mut self.row);
         let get = |k: &str| self.row.get(k).map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
@@ -407,6 +421,7 @@ impl<'a> StateRun<'a> {
                 due: self.due,
                 causal: self.causal.clone(),
                 open: self.open.clone(),
+                faults: self.faults,
                 row: self.row.clone(),
                 sums: self.sums.clone(),
                 counts: self.counts.clone(),
@@ -429,6 +444,7 @@ impl<'a> StateRun<'a> {
         let m = state.mode;
         (self.env_steps, self.time) = (state.env_steps, state.time);
         (self.sac.updates, self.due, self.causal, self.open) = (m.updates, m.due, m.causal, m.open);
+        self.faults = m.faults;
         (self.row, self.last_eval) = (m.row, m.last_eval);
         self.counts = match m.summed {
             Some(summed) if m.counts.is_empty() => m.sums.keys().map(|k| (k.clone(), summed)).collect(),
