@@ -1,7 +1,7 @@
 //! The fast conv ops agree with candle's built-in ones: forward and every gradient.
 
 use candle_core::{Device, Tensor, Var};
-use ifactor_cip::encoder::conv::{conv2d, conv_transpose2d};
+use ifactor_cip::nn::conv::{conv2d, conv_transpose2d};
 use rand::{Rng, SeedableRng};
 
 fn random(shape: &[usize], rng: &mut impl Rng) -> Tensor {
@@ -127,7 +127,8 @@ fn input_gradient_is_skipped_for_raw_pixels() {
 
 #[test]
 fn fused_bias_and_relu_match_candle_composite() {
-    use ifactor_cip::encoder::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
+    use ifactor_cip::nn::conv::{conv_layer, ConvBackend, ConvSpec};
+    use ifactor_cip::nn::Act;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
     // (transpose, batch, c_in, side, c_out, k, stride, pad)
     for (transpose, b, ci, side, co, k, s, p) in
@@ -137,7 +138,7 @@ fn fused_bias_and_relu_match_candle_composite() {
         let w_shape = if transpose { [ci, co, k, k] } else { [co, ci, k, k] };
         let w = Var::from_tensor(&random(&w_shape, &mut rng)).unwrap();
         let bias = Var::from_tensor(&random(&[co], &mut rng)).unwrap();
-        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Activation::Relu, backend };
+        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Some(Act::Relu), backend };
         let what = format!("fused transpose={transpose} k{k} s{s} p{p}");
         let ours = conv_layer(&x, &w, Some(&bias), spec(ConvBackend::Fast)).unwrap();
         compare(
@@ -152,7 +153,8 @@ fn fused_bias_and_relu_match_candle_composite() {
 
 #[test]
 fn the_gathered_ops_off_the_cpu_path_match_the_fast_ones_forward_and_gradients() {
-    use ifactor_cip::encoder::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
+    use ifactor_cip::nn::conv::{conv_layer, ConvBackend, ConvSpec};
+    use ifactor_cip::nn::Act;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     // (transpose, batch, c_in, side, c_out, k, stride, pad): the encoder's and decoder's
     // layers, and padded and odd ones.
@@ -168,7 +170,7 @@ fn the_gathered_ops_off_the_cpu_path_match_the_fast_ones_forward_and_gradients()
         let w_shape = if transpose { [ci, co, k, k] } else { [co, ci, k, k] };
         let w = Var::from_tensor(&random(&w_shape, &mut rng)).unwrap();
         let bias = Var::from_tensor(&random(&[co], &mut rng)).unwrap();
-        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Activation::Relu, backend };
+        let spec = |backend| ConvSpec { stride: s, pad: p, transpose, act: Some(Act::Relu), backend };
         compare(
             &format!("gathered transpose={transpose} {b}x{ci}x{side} k{k} s{s} p{p}"),
             &[&x, &w, &bias],

@@ -6,8 +6,9 @@ use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
 use super::rate;
-use ifactor_cip::encoder::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
 use ifactor_cip::error::Result;
+use ifactor_cip::nn::conv::{conv_layer, ConvBackend, ConvSpec};
+use ifactor_cip::nn::Act;
 
 /// (name, transpose, c_in, c_out, input side, kernel) of the default encoder and decoder.
 const LAYERS: &[(&str, bool, usize, usize, usize, usize)] = &[
@@ -30,7 +31,7 @@ fn random(shape: &[usize], rng: &mut impl Rng) -> Result<Tensor> {
 /// layer), calls per second.
 fn layer_rate(backend: ConvBackend, transpose: bool, x: &Tensor, w: &Var, steps: usize) -> Result<f64> {
     let step = || -> Result<()> {
-        let y = conv_layer(x, w, None, ConvSpec { stride: 2, pad: 0, transpose, act: Activation::Relu, backend })?;
+        let y = conv_layer(x, w, None, ConvSpec { stride: 2, pad: 0, transpose, act: Some(Act::Relu), backend })?;
         y.sum_all()?.backward()?;
         Ok(())
     };

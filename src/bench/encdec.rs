@@ -9,9 +9,9 @@ use rand::{Rng, SeedableRng};
 use serde_json::{json, Value};
 
 use super::peer_ms;
-use ifactor_cip::encoder::conv::ConvBackend;
 use ifactor_cip::encoder::pixel::{preprocess, reconstruction_loss, PixelConfig, PixelDecoder, PixelEncoder};
 use ifactor_cip::error::Result;
+use ifactor_cip::nn::conv::ConvBackend;
 use ifactor_cip::nn::optim::{clip_grad_norm, Adam, AdamConfig};
 use ifactor_cip::nn::params::Params;
 

@@ -1,9 +1,10 @@
-//! `cip bench gemm`: the f32 GEMM peak of this machine through the `gemm` crate, the
-//! ceiling that the conv kernels are measured against.
+//! `cip bench gemm`: the f32 GEMM peak of this machine through the `gemm` crate (by the
+//! wrapper every kernel uses), the ceiling that the conv kernels are measured against.
 
 use std::time::Instant;
 
-use gemm::{gemm, Parallelism};
+use gemm::Parallelism;
+use ifactor_cip::nn::gemm::{matmul, View};
 use serde_json::{json, Value};
 
 /// Best GFLOP/s of an n x n x n f32 GEMM over `reps` runs.
@@ -14,30 +15,7 @@ pub fn peak_gflops(n: usize, reps: usize, parallelism: Parallelism) -> f64 {
     let mut best = f64::MAX;
     for _ in 0..reps + 1 {
         let start = Instant::now();
-        // SAFETY: all three buffers are n x n, row-major, and distinct.
-        unsafe {
-            gemm(
-                n,
-                n,
-                n,
-                c.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                a.as_ptr(),
-                1,
-                n as isize,
-                b.as_ptr(),
-                1,
-                n as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                parallelism,
-            );
-        }
+        matmul(&mut c, false, View::row_major(&a, n, n), View::row_major(&b, n, n), parallelism);
         best = best.min(start.elapsed().as_secs_f64());
     }
     2.0 * (n as f64).powi(3) / best * 1e-9

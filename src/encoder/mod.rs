@@ -1,4 +1,3 @@
-//! Observation encoders and decoders, and the fast CPU conv ops they run on.
+//! The pixel encoder and decoder, on the conv ops of `nn::conv`.
 
-pub mod conv;
 pub mod pixel;

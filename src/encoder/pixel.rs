@@ -9,14 +9,23 @@ use crate::keys::documented;
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 
-use super::conv::{conv_layer, Activation, ConvBackend, ConvSpec};
+use crate::nn::conv::{conv_layer, ConvBackend, ConvSpec};
+use crate::nn::Act;
 
 /// Frames (B, H, W, C) uint8 -> network input (B, C, H, W) f32 in [-0.5, 0.5]: x / 255 - 0.5.
 pub fn preprocess(frames: &Tensor) -> Result<Tensor> {
     frames.permute((0, 3, 1, 2))?.to_dtype(DType::F32)?.affine(1.0 / 255.0, -0.5)
 }
 
-/// A conv or transposed-conv layer with bias, on the fast ops of [`super::conv`].
+/// A layer's direction: a conv (the encoder's, big to small) or a transposed conv (the
+/// decoder's, small to big).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    Conv,
+    Transposed,
+}
+
+/// A conv or transposed-conv layer with bias, on the fast ops of [`crate::nn::conv`].
 #[derive(Debug, Clone)]
 pub struct ConvLayer {
     weight: Tensor,
@@ -37,17 +46,15 @@ impl ConvLayer {
         Ok(ConvLayer { weight, bias, spec })
     }
 
-    /// Stride 2, no padding, ReLU or not: the encoder's and decoder's layers.
+    /// Stride 2, no padding: the encoder's and decoder's layers.
     fn stride2(
         vb: VarBuilder,
-        c_in: usize,
-        c_out: usize,
-        k: usize,
-        transpose: bool,
-        relu: bool,
+        (c_in, c_out, k): (usize, usize, usize),
+        kind: Kind,
+        act: Option<Act>,
         backend: ConvBackend,
     ) -> Result<Self> {
-        let act = if relu { Activation::Relu } else { Activation::None };
+        let transpose = kind == Kind::Transposed;
         Self::new(vb, c_in, c_out, k, ConvSpec { stride: 2, pad: 0, transpose, act, backend })
     }
 }
@@ -100,15 +107,8 @@ impl PixelEncoder {
             .iter()
             .enumerate()
             .map(|(i, &k)| {
-                ConvLayer::stride2(
-                    vb.pp(format!("conv{i}")),
-                    channels[i],
-                    channels[i + 1],
-                    k,
-                    false,
-                    true,
-                    cfg.conv_backend,
-                )
+                let shape = (channels[i], channels[i + 1], k);
+                ConvLayer::stride2(vb.pp(format!("conv{i}")), shape, Kind::Conv, Some(Act::Relu), cfg.conv_backend)
             })
             .collect::<Result<_>>()?;
         Ok(PixelEncoder { layers })
@@ -148,15 +148,8 @@ impl PixelDecoder {
             .iter()
             .enumerate()
             .map(|(i, &k)| {
-                ConvLayer::stride2(
-                    vb.pp(format!("deconv{i}")),
-                    channels[i],
-                    channels[i + 1],
-                    k,
-                    true,
-                    i < last,
-                    cfg.conv_backend,
-                )
+                let (shape, act) = ((channels[i], channels[i + 1], k), (i < last).then_some(Act::Relu));
+                ConvLayer::stride2(vb.pp(format!("deconv{i}")), shape, Kind::Transposed, act, cfg.conv_backend)
             })
             .collect::<Result<_>>()?;
         Ok(PixelDecoder { fc, layers, width })

@@ -16,7 +16,9 @@
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
-use gemm::{gemm, Parallelism};
+use gemm::Parallelism;
+
+use crate::nn::gemm::{matmul, View};
 
 use super::Act;
 
@@ -118,45 +120,6 @@ fn parallelism() -> Parallelism {
     }
 }
 
-/// dst (m, n) = [dst +] lhs (m, k) . rhs (k, n), each given by its row and column strides.
-#[allow(clippy::too_many_arguments)]
-fn matmul(
-    dst: &mut [f32],
-    accumulate: bool,
-    (m, n, k): (usize, usize, usize),
-    lhs: &[f32],
-    (lhs_rs, lhs_cs): (usize, usize),
-    rhs: &[f32],
-    (rhs_rs, rhs_cs): (usize, usize),
-) {
-    debug_assert_eq!(dst.len(), m * n);
-    // SAFETY: the strides describe in-bounds views of `lhs` (m x k), `rhs` (k x n) and
-    // `dst` (m x n, row-major), which the callers size accordingly.
-    unsafe {
-        gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs as isize,
-            lhs_rs as isize,
-            rhs.as_ptr(),
-            rhs_cs as isize,
-            rhs_rs as isize,
-            if accumulate { 1.0 } else { 0.0 },
-            1.0,
-            false,
-            false,
-            false,
-            parallelism(),
-        )
-    }
-}
-
 /// The forward op: operands x (N, I), W (O, I), b (O).
 struct DenseOp {
     act: Option<Act>,
@@ -185,7 +148,7 @@ impl CustomOp3 for DenseOp {
             y.extend_from_slice(b);
         }
         // x (N, I) . W^T (I, O): W^T's rows are W's columns.
-        matmul(&mut y, true, (n, o, i), x, (i, 1), w, (1, i));
+        matmul(&mut y, true, View::row_major(x, n, i), View::row_major(w, o, i).t(), parallelism());
         match self.act {
             Some(Act::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
             Some(Act::Elu) => y.iter_mut().for_each(|v| {

@@ -2,8 +2,10 @@
 //! GRU cell, and activations written with primitive ops so that gradients flow through
 //! them (candle's fused softmax, layer_norm and rms_norm have no backward pass).
 
+pub mod conv;
 pub mod dense;
 pub mod dist;
+pub mod gemm;
 pub mod noise;
 pub mod optim;
 pub mod params;

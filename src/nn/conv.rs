@@ -26,10 +26,12 @@
 //! this path never runs through it.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
-use gemm::{gemm, Parallelism};
+use gemm::Parallelism;
 use rayon::prelude::*;
 
 use crate::nn::dense::f32_slice;
+use crate::nn::gemm::{matmul, View};
+use crate::nn::Act;
 
 /// The geometry shared by both ops: see the module docs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -274,56 +276,6 @@ fn col2im_body(g: &Geometry, col: &[f32], row_stride: usize, big: &mut [f32], pa
     }
 }
 
-/// A row-major matrix view for `gemm`.
-#[derive(Clone, Copy)]
-struct Mat {
-    ptr: *const f32,
-    rows: usize,
-    cols: usize,
-}
-
-impl Mat {
-    fn of(data: &[f32], rows: usize, cols: usize) -> Self {
-        assert_eq!(data.len(), rows * cols);
-        Mat { ptr: data.as_ptr(), rows, cols }
-    }
-}
-
-/// dst (m x n, row-major) = [dst +] op(a) . op(b), op = transpose where asked.
-fn matmul(dst: &mut [f32], accumulate: bool, a: Mat, a_t: bool, b: Mat, b_t: bool, par: Parallelism) {
-    let (m, k) = if a_t { (a.cols, a.rows) } else { (a.rows, a.cols) };
-    let n = if b_t { b.rows } else { b.cols };
-    assert_eq!(k, if b_t { b.cols } else { b.rows });
-    assert_eq!(dst.len(), m * n);
-    // Row-major strides: element (i, j) of op(a) is at i * rs + j * cs.
-    let (a_rs, a_cs) = if a_t { (1, a.cols as isize) } else { (a.cols as isize, 1) };
-    let (b_rs, b_cs) = if b_t { (1, b.cols as isize) } else { (b.cols as isize, 1) };
-    // SAFETY: the views cover their slices (checked above), and dst aliases neither.
-    unsafe {
-        gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.ptr,
-            a_cs,
-            a_rs,
-            b.ptr,
-            b_cs,
-            b_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
-}
-
 /// How the batch is cut: `tasks` parallel tasks of `per_task` samples, each processed in
 /// groups of `group` samples whose columns sit side by side in one GEMM (small images have
 /// few columns each: 4 for the last encoder layer, 1 for the first decoder layer), and the
@@ -437,19 +389,19 @@ impl Geometry {
 }
 
 /// Add a per-channel bias and apply the activation, in place, on (C, len) planes.
-fn epilogue(planes: &mut [f32], len: usize, bias: Option<&[f32]>, act: Activation) {
+fn epilogue(planes: &mut [f32], len: usize, bias: Option<&[f32]>, act: Fused) {
     for (c, plane) in planes.chunks_mut(len).enumerate() {
         let b = bias.map_or(0.0, |b| b[c % b.len()]);
         match act {
-            Activation::None if b != 0.0 => plane.iter_mut().for_each(|v| *v += b),
-            Activation::None => {}
-            Activation::Relu => plane.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
+            Fused::Bias if b != 0.0 => plane.iter_mut().for_each(|v| *v += b),
+            Fused::Bias => {}
+            Fused::BiasRelu => plane.iter_mut().for_each(|v| *v = (*v + b).max(0.0)),
         }
     }
 }
 
 /// small_b = act(Wm . im2col(big_b) + bias) for every sample.
-pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
+pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Fused) -> Vec<f32> {
     let p = plan(g);
     let (n, cs) = (g.small_len(), g.c_small);
     let mut small = vec![0f32; g.batch * cs * n];
@@ -457,7 +409,13 @@ pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
     p.run(g, Vec::new, |prod: &mut Vec<f32>, s, first, count| {
         let cols = g.columns(big, first, count, &mut s.col, &mut s.parts);
         prod.resize(cs * count * n, 0.0);
-        matmul(prod, false, Mat::of(wm, cs, g.col_rows()), false, Mat::of(cols, g.col_rows(), count * n), false, p.par);
+        matmul(
+            prod,
+            false,
+            View::row_major(wm, cs, g.col_rows()),
+            View::row_major(cols, g.col_rows(), count * n),
+            p.par,
+        );
         // SAFETY: samples first..first+count belong to this group alone.
         let dst = unsafe { out.slice(first * cs * n, count * cs * n) };
         transpose_blocks(prod, cs, count, n, dst);
@@ -467,7 +425,7 @@ pub fn down(g: &Geometry, big: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
 }
 
 /// big_b = act(col2im(Wm^T . small_b) + bias) for every sample.
-pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Activation) -> Vec<f32> {
+pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Fused) -> Vec<f32> {
     let p = plan(g);
     let big_len = g.c_big * g.big_len();
     let mut big = vec![0f32; g.batch * big_len];
@@ -479,7 +437,13 @@ pub fn up(g: &Geometry, small: &[f32], wm: &[f32], bias: Option<&[f32]>, act: Ac
             let cols = count * g.small_len();
             let x = g.channel_major(small, first, count, &mut s.small);
             let col = &mut s.col[..g.col_rows() * cols];
-            matmul(col, false, Mat::of(wm, g.c_small, g.col_rows()), true, Mat::of(x, g.c_small, cols), false, p.par);
+            matmul(
+                col,
+                false,
+                View::row_major(wm, g.c_small, g.col_rows()).t(),
+                View::row_major(x, g.c_small, cols),
+                p.par,
+            );
             for j in 0..count {
                 // SAFETY: sample first + j belongs to this group alone.
                 let dst = unsafe { out.slice((first + j) * big_len, big_len) };
@@ -521,20 +485,20 @@ fn backward(g: &Geometry, big: &[f32], small: &[f32], wm: &[f32], want: ImageGra
             let cols = count * n;
             let col = g.columns(big, first, count, &mut s.col, &mut s.parts);
             let sm = g.channel_major(small, first, count, &mut s.small);
-            matmul(acc, *started, Mat::of(sm, cs, cols), false, Mat::of(col, k, cols), true, p.par);
+            matmul(acc, *started, View::row_major(sm, cs, cols), View::row_major(col, k, cols).t(), p.par);
             *started = true;
             match want {
                 ImageGrad::None => {}
                 ImageGrad::Small => {
                     prod.resize(cs * cols, 0.0);
-                    matmul(prod, false, Mat::of(wm, cs, k), false, Mat::of(col, k, cols), false, p.par);
+                    matmul(prod, false, View::row_major(wm, cs, k), View::row_major(col, k, cols), p.par);
                     // SAFETY: samples first..first+count belong to this group alone.
                     transpose_blocks(prod, cs, count, n, unsafe { out.slice(first * cs * n, count * cs * n) });
                 }
                 ImageGrad::Big => {
                     let big_len = g.c_big * g.big_len();
                     prod.resize(k * cols, 0.0);
-                    matmul(prod, false, Mat::of(wm, cs, k), true, Mat::of(sm, cs, cols), false, p.par);
+                    matmul(prod, false, View::row_major(wm, cs, k).t(), View::row_major(sm, cs, cols), p.par);
                     for j in 0..count {
                         // SAFETY: sample first + j belongs to this group alone.
                         let dst = unsafe { out.slice((first + j) * big_len, big_len) };
@@ -556,11 +520,12 @@ pub fn weight_grad(g: &Geometry, big: &[f32], small: &[f32]) -> Vec<f32> {
     backward(g, big, small, &[], ImageGrad::None).0
 }
 
-/// The activation fused into a conv layer.
+/// What the CPU kernel fuses into its output. Of the layer activations ([`Act`]) only ReLU
+/// is fused; [`conv_layer`] applies the others after the op, with candle's ops.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Activation {
-    None,
-    Relu,
+pub enum Fused {
+    Bias,
+    BiasRelu,
 }
 
 /// g = dy where the layer's ReLU output y was positive, else 0.
@@ -660,7 +625,7 @@ impl CustomOp1 for BiasGradOp {
 struct ConvOp {
     g: Geometry,
     transpose: bool,
-    act: Activation,
+    act: Fused,
 }
 
 impl CustomOp3 for ConvOp {
@@ -702,8 +667,8 @@ impl CustomOp3 for ConvOp {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let g = self.g;
         let dy = match self.act {
-            Activation::Relu => dy.contiguous()?.apply_op2_no_bwd(&y.contiguous()?, &ReluGradOp)?,
-            Activation::None => dy.contiguous()?,
+            Fused::BiasRelu => dy.contiguous()?.apply_op2_no_bwd(&y.contiguous()?, &ReluGradOp)?,
+            Fused::Bias => dy.contiguous()?,
         };
         let db = dy.apply_op1_no_bwd(&BiasGradOp)?;
         let (want, big, small) = match (self.transpose, x.track_op()) {
@@ -746,7 +711,7 @@ pub struct ConvSpec {
     pub stride: usize,
     pub pad: usize,
     pub transpose: bool,
-    pub act: Activation,
+    pub act: Option<Act>,
     pub backend: ConvBackend,
 }
 
@@ -759,19 +724,25 @@ pub fn conv_layer(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, spec: Conv
     } else {
         Geometry::conv(x.dims(), weight.dims(), spec.stride, spec.pad)?
     };
-    let y = match (spec.backend, custom) {
-        (ConvBackend::Fast, true) => return custom_op(x, weight, bias, g, spec),
-        (ConvBackend::Fast | ConvBackend::Gather, _) => gathered(x, weight, &g, spec.transpose)?,
-        (ConvBackend::Candle, _) if spec.transpose => x.conv_transpose2d(weight, spec.pad, 0, spec.stride, 1)?,
-        (ConvBackend::Candle, _) => x.conv2d(weight, spec.pad, spec.stride, 1, 1)?,
+    if spec.backend == ConvBackend::Fast && custom {
+        // The kernel fuses the bias and a ReLU; any other activation follows it.
+        return match spec.act {
+            None | Some(Act::Relu) => custom_op(x, weight, bias, g, spec),
+            Some(act) => act.apply(&custom_op(x, weight, bias, g, ConvSpec { act: None, ..spec })?),
+        };
+    }
+    let y = match spec.backend {
+        ConvBackend::Fast | ConvBackend::Gather => gathered(x, weight, &g, spec.transpose)?,
+        ConvBackend::Candle if spec.transpose => x.conv_transpose2d(weight, spec.pad, 0, spec.stride, 1)?,
+        ConvBackend::Candle => x.conv2d(weight, spec.pad, spec.stride, 1, 1)?,
     };
     let y = match bias {
         Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
         None => y,
     };
     match spec.act {
-        Activation::Relu => y.relu(),
-        Activation::None => Ok(y),
+        Some(act) => act.apply(&y),
+        None => Ok(y),
     }
 }
 
@@ -789,7 +760,7 @@ fn custom_op(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, g: Geometry, sp
     x.contiguous()?.apply_op3(
         &weight.contiguous()?,
         &bias.contiguous()?,
-        ConvOp { g, transpose: spec.transpose, act: spec.act },
+        ConvOp { g, transpose: spec.transpose, act: if spec.act.is_some() { Fused::BiasRelu } else { Fused::Bias } },
     )
 }
 
@@ -823,7 +794,7 @@ pub fn gathered(x: &Tensor, weight: &Tensor, g: &Geometry, transpose: bool) -> R
 }
 
 fn plain(stride: usize, pad: usize, transpose: bool) -> ConvSpec {
-    ConvSpec { stride, pad, transpose, act: Activation::None, backend: ConvBackend::Fast }
+    ConvSpec { stride, pad, transpose, act: None, backend: ConvBackend::Fast }
 }
 
 /// 2-d convolution, no bias: x (B, C_in, H, W), weight (C_out, C_in, kh, kw).
