@@ -41,6 +41,34 @@ pub struct Estimators {
     reward_given_sr: Option<Conditional>,
 }
 
+/// One of the loss's four mutual-information terms: I(y; the blocks' z [| c]), estimated
+/// with the variational q(y | z [, c]) and weighted by lambda.
+struct MiTerm<'a> {
+    name: &'static str,
+    q: Option<&'a Conditional>,
+    blocks: &'a [Block],
+    y: &'a Tensor,
+    bound: Bound<'a>,
+    lambda: f64,
+}
+
+/// How a term is estimated: maximised through Barber and Agakov's lower bound, or minimised
+/// through CLUB's upper bound, whose negatives are drawn from the baseline q(y | c).
+enum Bound<'a> {
+    Lower { given: Option<&'a Tensor> },
+    Upper { given: &'a Tensor, baseline: Option<&'a Conditional> },
+}
+
+impl Bound<'_> {
+    /// c, what the term is conditioned on besides the blocks.
+    fn given(&self) -> Option<&Tensor> {
+        match self {
+            Bound::Lower { given } => *given,
+            Bound::Upper { given, .. } => Some(given),
+        }
+    }
+}
+
 /// One update's losses: what each optimiser steps on, every term by name, and the
 /// posterior rollout (the agent's start states).
 pub struct Losses {
@@ -303,53 +331,65 @@ impl WorldModel {
         let r_t = rewards.narrow(0, b, (t - 1) * b)?.unsqueeze(1)?;
         let sr_t = sr.narrow(0, b, (t - 1) * b)?.detach();
         let (lambda_a, lambda_r) = (self.cfg.lambda_a, self.cfg.lambda_r);
-        // A maximised term has no baseline; a minimised one draws its negatives from its
-        // baseline q(y | c) ([`super::mi`]).
         let specs = [
-            (&est.action_ctrl, CONTROLLABLE, Some(&prev_full), &a_prev, None, lambda_a, "mi_action_ctrl"),
-            (
-                &est.action_unctrl,
-                UNCONTROLLABLE,
-                Some(&prev_full),
-                &a_prev,
-                Some(&est.action_given_state),
-                lambda_a,
-                "mi_action_unctrl",
-            ),
-            (&est.reward_rel, REWARD_RELEVANT, None, &r_t, None, lambda_r, "mi_reward_rel"),
-            (
-                &est.reward_irr,
-                REWARD_IRRELEVANT,
-                Some(&sr_t),
-                &r_t,
-                Some(&est.reward_given_sr),
-                lambda_r,
-                "mi_reward_irr",
-            ),
+            MiTerm {
+                name: "mi_action_ctrl",
+                q: est.action_ctrl.as_ref(),
+                blocks: CONTROLLABLE,
+                y: &a_prev,
+                bound: Bound::Lower { given: Some(&prev_full) },
+                lambda: lambda_a,
+            },
+            MiTerm {
+                name: "mi_action_unctrl",
+                q: est.action_unctrl.as_ref(),
+                blocks: UNCONTROLLABLE,
+                y: &a_prev,
+                bound: Bound::Upper { given: &prev_full, baseline: est.action_given_state.as_ref() },
+                lambda: lambda_a,
+            },
+            MiTerm {
+                name: "mi_reward_rel",
+                q: est.reward_rel.as_ref(),
+                blocks: REWARD_RELEVANT,
+                y: &r_t,
+                bound: Bound::Lower { given: None },
+                lambda: lambda_r,
+            },
+            MiTerm {
+                name: "mi_reward_irr",
+                q: est.reward_irr.as_ref(),
+                blocks: REWARD_IRRELEVANT,
+                y: &r_t,
+                bound: Bound::Upper { given: &sr_t, baseline: est.reward_given_sr.as_ref() },
+                lambda: lambda_r,
+            },
         ];
         let mut terms = Vec::new();
-        for (q, blocks, cond, y, baseline, lambda, name) in specs {
-            let (Some(q), Some(z)) = (q, self.stacked(later, blocks, true)?) else { continue };
-            let input = match cond {
+        for term in specs {
+            let (Some(q), Some(z)) = (term.q, self.stacked(later, term.blocks, true)?) else { continue };
+            let input = match term.bound.given() {
                 Some(c) => Tensor::cat(&[&z, c], D::Minus1)?,
                 None => z,
             };
-            fit = (fit + fit_loss(q, &input, y)?)?;
-            let signed = match (baseline, cond) {
-                (None, _) => {
-                    let value = barber_agakov(q, &input, y)?;
-                    m.push(name, &value);
+            fit = (fit + fit_loss(q, &input, term.y)?)?;
+            let signed = match term.bound {
+                Bound::Lower { .. } => {
+                    let value = barber_agakov(q, &input, term.y)?;
+                    m.push(term.name, &value);
                     value.neg()?
                 }
-                (Some(Some(q_c)), Some(c)) => {
-                    fit = (fit + fit_loss(q_c, c, y)?)?;
-                    let value = club(q, &input, y, &q_c.sample(c, noise)?)?;
-                    m.push(name, &value);
+                Bound::Upper { given, baseline } => {
+                    let Some(q_c) = baseline else {
+                        candle_core::bail!("{}: a CLUB term needs its baseline estimator", term.name)
+                    };
+                    fit = (fit + fit_loss(q_c, given, term.y)?)?;
+                    let value = club(q, &input, term.y, &q_c.sample(given, noise)?)?;
+                    m.push(term.name, &value);
                     club_penalty(&value)?
                 }
-                _ => unreachable!("every CLUB term is conditional and has its baseline"),
             };
-            terms.push((signed * lambda)?);
+            terms.push((signed * term.lambda)?);
         }
         m.push("estimator_fit", &fit);
         Ok((terms, fit))
