@@ -13,7 +13,6 @@ use clap::{Parser, Subcommand};
 
 use ifactor_cip::config::Config;
 use ifactor_cip::env::{preview, EnvOptions, OptionValue};
-use ifactor_cip::sweep::slurm::Options as SlurmOptions;
 use ifactor_cip::sweep::Launch;
 use ifactor_cip::train::run_dir::RunDir;
 use ifactor_cip::{Error, Result};
@@ -77,51 +76,8 @@ enum Command {
     Sweep {
         #[command(subcommand)]
         action: Option<SweepAction>,
-        /// The preset every run starts from.
-        #[arg(long, value_name = "FILE.toml", required = true)]
-        config: Option<PathBuf>,
-        /// One axis of the grid, e.g. --grid agent=cip_sac,sac (repeatable).
-        #[arg(long = "grid", value_name = "KEY=V1,V2")]
-        grid: Vec<String>,
-        /// Seeds of every cell, e.g. 0-4 or 0,3,7.
-        #[arg(long, default_value = "0")]
-        seeds: String,
-        /// Override a config key in every run (repeatable).
-        #[arg(long = "set", value_name = "KEY=VALUE")]
-        set: Vec<String>,
-        /// The sweep directory: sweep.toml and one run directory per cell and seed.
-        #[arg(long, value_name = "DIR", required = true)]
-        out: Option<PathBuf>,
-        /// Replace a different sweep already in --out.
-        #[arg(long)]
-        force: bool,
-        #[arg(long, value_enum, default_value = "local")]
-        backend: ifactor_cip::sweep::Backend,
-        /// Local backend: runs at a time.
-        #[arg(long, default_value_t = 1)]
-        jobs: usize,
-        #[arg(long)]
-        partition: Option<String>,
-        /// SLURM time limit of each task, e.g. 04:00:00.
-        #[arg(long)]
-        time: Option<String>,
-        /// e.g. gpu:1.
-        #[arg(long)]
-        gres: Option<String>,
-        #[arg(long)]
-        cpus_per_task: Option<usize>,
-        #[arg(long)]
-        mem: Option<String>,
-        #[arg(long)]
-        account: Option<String>,
-        #[arg(long)]
-        qos: Option<String>,
-        /// SLURM tasks running at once (the array's % limit).
-        #[arg(long)]
-        array_parallelism: Option<usize>,
-        /// SLURM: print the sbatch script and submit nothing.
-        #[arg(long)]
-        dry_run: bool,
+        #[command(flatten)]
+        launch: Launch,
     },
     /// A sweep's results: per task the mean, median and interquartile mean over seeds with
     /// 95% stratified bootstrap intervals, the IQM across tasks and the probability of
@@ -291,31 +247,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Sweep { action: Some(SweepAction::Status { dir }), .. } => {
             println!("{}", ifactor_cip::sweep::status::status(&dir)?)
         }
-        Command::Sweep {
-            action: None,
-            config,
-            grid,
-            seeds,
-            set,
-            out,
-            force,
-            backend,
-            jobs,
-            partition,
-            time,
-            gres,
-            cpus_per_task,
-            mem,
-            account,
-            qos,
-            array_parallelism,
-            dry_run,
-        } => {
-            let slurm = SlurmOptions { partition, time, gres, cpus_per_task, mem, account, qos, array_parallelism };
-            let (preset, out) = (config.expect("clap requires --config"), out.expect("clap requires --out"));
-            let launch = Launch { preset, grid, seeds, sets: set, out, force, backend, jobs, slurm, dry_run };
-            ifactor_cip::sweep::launch(&launch)?
-        }
+        Command::Sweep { action: None, launch } => ifactor_cip::sweep::launch(&launch)?,
         Command::Report { dir, options } => print!("{}", ifactor_cip::report::report(&dir, &options)?),
         Command::Config { config, set } => print!("{}", Config::load(&config, &set)?.describe()?),
         Command::Eval { run, episodes, video, seed } => {

@@ -189,37 +189,59 @@ pub enum Backend {
     Slurm,
 }
 
-/// A `cip sweep` command line.
+/// A `cip sweep` command line. `--config` and `--out` are options of the command, not of
+/// its `status` subcommand, so they are `Option`s that clap requires when there is none.
+#[derive(Debug, Clone, clap::Args)]
 pub struct Launch {
-    pub preset: PathBuf,
+    /// The preset every run starts from.
+    #[arg(long = "config", value_name = "FILE.toml", required = true)]
+    pub preset: Option<PathBuf>,
+    /// One axis of the grid, e.g. --grid agent=cip_sac,sac (repeatable).
+    #[arg(long = "grid", value_name = "KEY=V1,V2")]
     pub grid: Vec<String>,
+    /// Seeds of every cell, e.g. 0-4 or 0,3,7.
+    #[arg(long, default_value = "0")]
     pub seeds: String,
+    /// Override a config key in every run (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
     pub sets: Vec<String>,
-    pub out: PathBuf,
+    /// The sweep directory: sweep.toml and one run directory per cell and seed.
+    #[arg(long, value_name = "DIR", required = true)]
+    pub out: Option<PathBuf>,
+    /// Replace a different sweep already in --out.
+    #[arg(long)]
     pub force: bool,
+    #[arg(long, value_enum, default_value = "local")]
     pub backend: Backend,
+    /// Local backend: runs at a time.
+    #[arg(long, default_value_t = 1)]
     pub jobs: usize,
+    #[command(flatten)]
     pub slurm: slurm::Options,
-    /// Print the sbatch script and submit nothing.
+    /// SLURM: print the sbatch script and submit nothing.
+    #[arg(long)]
     pub dry_run: bool,
 }
 
 /// Expand, check and prepare the sweep, then run it (local) or submit it (slurm).
 pub fn launch(l: &Launch) -> Result<()> {
+    let (Some(preset), Some(out)) = (&l.preset, &l.out) else {
+        return Err(Error::Msg("cip sweep: --config and --out are both required".into()));
+    };
     let grid = l.grid.iter().map(|g| Axis::parse(g)).collect::<Result<Vec<_>>>()?;
-    let sweep = Sweep::new(&l.preset, grid, parse_seeds(&l.seeds)?, l.sets.clone(), &l.out)?;
+    let sweep = Sweep::new(preset, grid, parse_seeds(&l.seeds)?, l.sets.clone(), out)?;
     if l.dry_run {
         sweep.configs()?;
-        print!("{}", slurm::script(&sweep, &l.out, &l.slurm)?);
+        print!("{}", slurm::script(&sweep, out, &l.slurm)?);
         return Ok(());
     }
-    sweep.prepare(&l.out, l.force)?;
-    println!("sweep of {} runs in {} (manifest: sweep.toml)", sweep.runs.len(), l.out.display());
+    sweep.prepare(out, l.force)?;
+    println!("sweep of {} runs in {} (manifest: sweep.toml)", sweep.runs.len(), out.display());
     match l.backend {
         Backend::Local => local::run(&sweep, l.jobs),
         Backend::Slurm => {
-            let job = slurm::submit(&sweep, &l.out, &l.slurm)?;
-            println!("submitted job array {job}; `cip sweep status {}` shows it", l.out.display());
+            let job = slurm::submit(&sweep, out, &l.slurm)?;
+            println!("submitted job array {job}; `cip sweep status {}` shows it", out.display());
             Ok(())
         }
     }

@@ -13,16 +13,26 @@ use super::{quoted, Sweep};
 use crate::error::{Error, Result};
 
 /// The sbatch options a sweep passes on, each only where given.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, clap::Args)]
 pub struct Options {
+    #[arg(long)]
     pub partition: Option<String>,
+    /// SLURM time limit of each task, e.g. 04:00:00.
+    #[arg(long)]
     pub time: Option<String>,
+    /// e.g. gpu:1.
+    #[arg(long)]
     pub gres: Option<String>,
+    #[arg(long)]
     pub cpus_per_task: Option<usize>,
+    #[arg(long)]
     pub mem: Option<String>,
+    #[arg(long)]
     pub account: Option<String>,
+    #[arg(long)]
     pub qos: Option<String>,
-    /// The `%` limit of the array: tasks running at once.
+    /// SLURM tasks running at once (the array's % limit).
+    #[arg(long)]
     pub array_parallelism: Option<usize>,
 }
 
