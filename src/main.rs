@@ -207,7 +207,13 @@ fn train(config: Option<PathBuf>, set: Vec<String>, logdir: Option<PathBuf>, for
             println!("{}: no checkpoint yet, so the run starts from the beginning", dir.display());
             return run_agent(&cfg, &mut RunDir::restart(dir, lock)?, false);
         }
-        let steps = checkpoint::read_state(&checkpoint::latest(dir)?)?["env_steps"].as_u64().unwrap_or(0);
+        // The newest checkpoint that reads: newer ones that do not are set aside, never deleted.
+        let has_replay = |c: &std::path::Path| match cfg.agent.is_state() {
+            true => state_run::has_replay(dir, c),
+            false => pixel_run::has_replay(dir, c),
+        };
+        let steps =
+            checkpoint::read_state(&checkpoint::resumable(dir, has_replay)?)?["env_steps"].as_u64().unwrap_or(0);
         let cfg = if set.is_empty() { cfg } else { RunDir::lengthen(dir, &set, steps)? };
         return run_agent(&cfg, &mut RunDir::resume(dir, steps, lock)?, true);
     }

@@ -301,6 +301,31 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
     let discoveries = |dir: &std::path::Path| std::fs::read_to_string(dir.join("causal.jsonl")).unwrap();
     assert_eq!(discoveries(&whole), discoveries(&killed), "and finds the same causal structures");
 
+    // A finished run whose last checkpoint was torn (a disk that filled, a node that died
+    // mid-write) goes on from the newest one that reads, sets the torn one aside, and
+    // writes the same run again from there.
+    let torn = base.join("torn");
+    assert!(Command::new("cp")
+        .args(["-r", whole.to_str().unwrap(), torn.to_str().unwrap()])
+        .status()
+        .unwrap()
+        .success());
+    let actor = torn.join("checkpoints/step_0000002000/actor.safetensors");
+    let bytes = std::fs::read(&actor).unwrap();
+    std::fs::write(&actor, &bytes[..bytes.len() / 2]).unwrap();
+    let out = resume(&torn);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(
+        stderr.contains("actor.safetensors: cannot read checkpoint") && stderr.contains("step_0000002000.unreadable"),
+        "{stderr}"
+    );
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("resumed from")
+            && torn.join("checkpoints/step_0000002000.unreadable/actor.safetensors").exists()
+    );
+    assert_eq!(rows(&torn), a, "resumed from the checkpoint before, it is the same run");
+
     // A run directory whose run died before its first checkpoint starts from the beginning;
     // here on one thread, where the runs above had the second core's fork (on two cores).
     let fresh = base.join("fresh");

@@ -286,6 +286,16 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
         longer.last()
     );
     assert!(std::fs::read_to_string(whole.join("config.toml")).unwrap().contains("env_steps = 500"));
+
+    // A torn last checkpoint is set aside, never deleted; the one before it reads, but a pixel
+    // run keeps its replay beside the latest checkpoint only, so it cannot go on exactly.
+    let actor = whole.join("checkpoints/step_0000000500/actor.safetensors");
+    let bytes = std::fs::read(&actor).unwrap();
+    std::fs::write(&actor, &bytes[..bytes.len() / 2]).unwrap();
+    let out = cip(&["train", "--resume", "--logdir", whole.to_str().unwrap()]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.code() == Some(1) && stderr.contains("its replay is gone"), "{stderr}");
+    assert!(whole.join("checkpoints/step_0000000500.unreadable/actor.safetensors").exists(), "{stderr}");
     std::fs::remove_dir_all(base).ok();
 }
 

@@ -56,7 +56,11 @@ pub fn list(run: &Path) -> Result<Vec<PathBuf>> {
     let mut dirs: Vec<PathBuf> = fs::read_dir(&root)
         .map_err(|e| Error::io(&root, e))?
         .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.is_dir() && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step_")))
+        // `step_N.unreadable` is a checkpoint set aside (see [`resumable`]).
+        .filter(|p| {
+            p.is_dir()
+                && p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("step_") && !n.contains('.'))
+        })
         .collect();
     dirs.sort();
     Ok(dirs)
@@ -66,6 +70,60 @@ pub fn latest(run: &Path) -> Result<PathBuf> {
     list(run)?
         .pop()
         .ok_or_else(|| Error::Msg(format!("{}: no checkpoint in {}/checkpoints", run.display(), run.display())))
+}
+
+/// Whether every file of the checkpoint in `dir` reads: its state.json and each
+/// safetensors file, whole.
+fn readable(dir: &Path) -> Result<()> {
+    read_state(dir)?;
+    for entry in fs::read_dir(dir).map_err(|e| Error::io(dir, e))?.flatten() {
+        let path = entry.path();
+        if path.extension().is_some_and(|e| e == "safetensors") {
+            candle_core::safetensors::load(&path, &Device::Cpu)
+                .map_err(|e| Error::Msg(format!("{}: cannot read checkpoint ({e})", path.display())))?;
+        }
+    }
+    Ok(())
+}
+
+/// The checkpoint to resume from: the newest whose files all read. Each newer one that does
+/// not is set aside as `step_N.unreadable` (never deleted), and said so on stderr (a sweep's
+/// `train.log`). A readable checkpoint whose replay is gone (`has_replay`: pixel runs keep
+/// it beside the latest checkpoint only) cannot be resumed exactly, and is an error.
+pub fn resumable(run: &Path, has_replay: impl Fn(&Path) -> bool) -> Result<PathBuf> {
+    let mut set_aside = Vec::new();
+    for dir in list(run)?.into_iter().rev() {
+        match readable(&dir) {
+            Ok(()) if has_replay(&dir) => {
+                if !set_aside.is_empty() {
+                    eprintln!("warning: resuming from {}, the newest checkpoint that reads", dir.display());
+                }
+                return Ok(dir);
+            }
+            Ok(()) => {
+                return Err(Error::Msg(format!(
+                    "{}: the newest checkpoint that reads, but its replay is gone (a pixel run keeps it beside the latest checkpoint only), so the run cannot go on exactly; the unreadable ones are kept as {}",
+                    dir.display(),
+                    set_aside.join(", ")
+                )));
+            }
+            Err(e) => {
+                let taken = |p: &PathBuf| p.exists();
+                let aside = (0..)
+                    .map(|i| dir.with_extension(if i == 0 { "unreadable".into() } else { format!("unreadable.{i}") }))
+                    .find(|p| !taken(p))
+                    .expect("a free name");
+                fs::rename(&dir, &aside).map_err(|err| Error::io(&aside, err))?;
+                eprintln!("warning: {e}; the checkpoint is kept as {} and the one before it is tried", aside.display());
+                set_aside.push(aside.display().to_string());
+            }
+        }
+    }
+    Err(Error::Msg(format!(
+        "{}: no checkpoint reads{}",
+        run.display(),
+        if set_aside.is_empty() { String::new() } else { format!(" (kept as {})", set_aside.join(", ")) }
+    )))
 }
 
 /// Read the tensors of one checkpoint file.
@@ -78,6 +136,11 @@ pub fn read(dir: &Path, name: &str) -> Result<HashMap<String, Tensor>> {
 /// Where the replay of the checkpoint at `step` is kept: beside the checkpoints, one file.
 pub fn replay_path(run: &Path, step: u64) -> PathBuf {
     run.join("checkpoints").join(format!("replay_{step:010}.safetensors"))
+}
+
+/// Where a state run's replay blocks are kept, shared by its checkpoints.
+pub fn replay_dir(run: &Path) -> PathBuf {
+    run.join("checkpoints").join("replay")
 }
 
 /// Remove every replay file but the one of the checkpoint at `step`: only the latest

@@ -503,6 +503,13 @@ impl<'a> PixelRun<'a> {
     }
 }
 
+/// Whether the checkpoint in `dir` of the pixel run at `run` still has its replay (kept
+/// beside the latest checkpoint only).
+pub fn has_replay(run: &std::path::Path, dir: &std::path::Path) -> bool {
+    let step = checkpoint::read_state(dir).ok().and_then(|s| s["env_steps"].as_u64());
+    step.is_some_and(|step| checkpoint::replay_path(run, step).exists())
+}
+
 /// `cip train`: a new run in `run`, or (`resume`) the continuation of the one there.
 pub fn train(cfg: &Config, run: &mut RunDir, resume: bool) -> Result<()> {
     PixelRun::new(cfg, run, resume)?.run(run)

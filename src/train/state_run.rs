@@ -33,7 +33,7 @@ use crate::train::run_dir::{Row, RunDir};
 use crate::train::run_state::{Episodes, Rngs, RunState};
 use crate::train::seeds::Seeds;
 use crate::train::timing::{Phase, Timings};
-use crate::train::transition_replay::TransitionReplay;
+use crate::train::transition_replay::{ReplayMark, TransitionReplay};
 
 /// [s, a, r] rows of the local causal buffer, as DirectLiNGAM's columns.
 fn columns(buffer: &VecDeque<Vec<f32>>) -> Vec<Vec<f64>> {
@@ -124,6 +124,10 @@ struct SacState {
     summed: Option<f64>,
     #[serde(default)]
     last_eval: Option<(u64, String)>,
+    /// The rows of the replay this checkpoint holds; checkpoints from before the blocks have
+    /// none, and their replay in one file beside them.
+    #[serde(default)]
+    replay: Option<ReplayMark>,
 }
 
 /// A state-mode run in progress.
@@ -404,7 +408,8 @@ impl<'a> StateRun<'a> {
             episodes.insert(format!("actions.{i}"), Tensor::from_vec(flat, (actions.len(), actions[0].len()), &cpu)?);
         }
         files.push(("episodes", episodes));
-        self.replay.save(&checkpoint::replay_path(&run.path, step))?;
+        let (mark, tail) = self.replay.save_blocks(&checkpoint::replay_dir(&run.path))?;
+        files.push(("replay_tail", tail));
         let state = RunState {
             env_steps: step,
             name: self.cfg.name.clone(),
@@ -427,16 +432,22 @@ impl<'a> StateRun<'a> {
                 counts: self.counts.clone(),
                 summed: None,
                 last_eval: self.last_eval.clone(),
+                replay: Some(mark),
             },
         };
         checkpoint::save(&run.path, step, &files, &state.to_json()?, self.cfg.train.keep_checkpoints)?;
+        // Blocks that no kept checkpoint needs go, and so do replays in the older one-file form.
+        let oldest = checkpoint::list(&run.path)?.first().map(|d| RunState::<SacState>::read(d)).transpose()?;
+        let oldest = oldest.and_then(|s| s.mode.replay).unwrap_or(ReplayMark { written: 0, capacity: 0 });
+        TransitionReplay::prune_blocks(&checkpoint::replay_dir(&run.path), oldest, mark)?;
         checkpoint::prune_replays(&run.path, step)?;
         self.time.add(Phase::Checkpoint, started);
         Ok(())
     }
 
-    /// Continue from the latest checkpoint of `run`: [`StateRun::checkpoint`] read back, and
-    /// every env copy reset to its open episode's seed and replayed to the observation it had.
+    /// Continue from the latest checkpoint of `run` (the caller has set aside any that do not
+    /// read): [`StateRun::checkpoint`] read back, and every env copy reset to its open
+    /// episode's seed and replayed to the observation it had.
     fn restore(&mut self, run: &RunDir) -> Result<()> {
         let dir = checkpoint::latest(&run.path)?;
         let state = RunState::<SacState>::read(&dir)?;
@@ -454,7 +465,22 @@ impl<'a> StateRun<'a> {
         let r = &state.rngs;
         (self.action_rng, self.replay_rng, self.noise.rng) = (r.actions.rng()?, r.replay.rng()?, r.noise.rng()?);
         let (s_dim, a_dim) = dims(&self.spec)?;
-        self.replay = TransitionReplay::load(&checkpoint::replay_path(&run.path, self.env_steps), s_dim, a_dim)?;
+        let blocks = checkpoint::replay_dir(&run.path);
+        self.replay = match m.replay {
+            Some(mark) => {
+                let replay = TransitionReplay::load_blocks(
+                    &blocks,
+                    &checkpoint::read(&dir, "replay_tail")?,
+                    mark,
+                    s_dim,
+                    a_dim,
+                )?;
+                // Blocks past this checkpoint were written by a run beyond it that is given up.
+                TransitionReplay::prune_blocks(&blocks, ReplayMark { written: 0, capacity: 0 }, mark)?;
+                replay
+            }
+            None => TransitionReplay::load(&checkpoint::replay_path(&run.path, self.env_steps), s_dim, a_dim)?,
+        };
         if dir.join("causal_buffer.safetensors").exists() {
             let rows = checkpoint::read(&dir, "causal_buffer")?["rows"].to_vec2::<f32>()?;
             self.local = rows.into_iter().collect();
@@ -527,6 +553,18 @@ impl<'a> StateRun<'a> {
         println!("done: {} env steps, {} updates in {secs:.0} s", self.env_steps, self.sac.updates);
         println!("{}", self.time.summary());
         Ok(())
+    }
+}
+
+/// Whether the checkpoint in `dir` of the state run at `run` still has its replay.
+pub fn has_replay(run: &Path, dir: &Path) -> bool {
+    match RunState::<SacState>::read(dir).map(|s| s.mode.replay) {
+        Ok(Some(mark)) => TransitionReplay::has_blocks(&checkpoint::replay_dir(run), mark),
+        Ok(None) => checkpoint::read_state(dir)
+            .ok()
+            .and_then(|s| s["env_steps"].as_u64())
+            .is_some_and(|step| checkpoint::replay_path(run, step).exists()),
+        Err(_) => false,
     }
 }
 
