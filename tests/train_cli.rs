@@ -74,8 +74,8 @@ fn a_short_run_writes_its_directory_survives_env_faults_and_probes() {
     let names = checkpoint_names(&dir);
     assert_eq!(
         names,
-        ["replay_0000000240.safetensors", "step_0000000120", "step_0000000240"],
-        "checkpoints at 120 and 240 env steps, the replay beside the latest"
+        ["replay", "step_0000000120", "step_0000000240"],
+        "checkpoints at 120 and 240 env steps, the replay's episode files beside them"
     );
     assert!(std::fs::read_dir(&dir).unwrap().any(|e| e
         .unwrap()
@@ -173,7 +173,7 @@ fn sigterm_writes_a_checkpoint_before_exit() {
     assert!(out.status.success(), "exit {:?}", out.status);
     assert!(String::from_utf8_lossy(&out.stdout).contains("stopped by a signal"));
     let names = checkpoint_names(&dir);
-    assert!(names.len() == 2 && names[0].starts_with("replay_") && names[1].starts_with("step_"), "{names:?}");
+    assert!(names.len() == 2 && names[0] == "replay" && names[1].starts_with("step_"), "{names:?}");
     std::fs::remove_dir_all(dir).ok();
 }
 
@@ -287,15 +287,16 @@ fn an_agent_run_killed_with_sigkill_resumes_to_the_same_metrics_and_cip_eval_loa
     );
     assert!(std::fs::read_to_string(whole.join("config.toml")).unwrap().contains("env_steps = 500"));
 
-    // A torn last checkpoint is set aside, never deleted; the one before it reads, but a pixel
-    // run keeps its replay beside the latest checkpoint only, so it cannot go on exactly.
+    // A torn last checkpoint is set aside, never deleted, and the run goes on from the one
+    // before it: the same rows again.
     let actor = whole.join("checkpoints/step_0000000500/actor.safetensors");
     let bytes = std::fs::read(&actor).unwrap();
     std::fs::write(&actor, &bytes[..bytes.len() / 2]).unwrap();
     let out = cip(&["train", "--resume", "--logdir", whole.to_str().unwrap()]);
     let stderr = String::from_utf8_lossy(&out.stderr);
-    assert!(out.status.code() == Some(1) && stderr.contains("its replay is gone"), "{stderr}");
+    assert!(out.status.success() && stderr.contains("step_0000000500.unreadable"), "{stderr}");
     assert!(whole.join("checkpoints/step_0000000500.unreadable/actor.safetensors").exists(), "{stderr}");
+    assert_eq!(rows(&whole), longer, "resumed from the checkpoint before, it is the same run");
     std::fs::remove_dir_all(base).ok();
 }
 

@@ -71,7 +71,7 @@ documented! {
         pub log_every: usize [AtLeast(1.0)],
         /// Env steps between checkpoints.
         pub checkpoint_every: usize [AtLeast(1.0)],
-        /// Checkpoints kept, the newest; the replay is kept beside the latest only.
+        /// Checkpoints kept, the newest; each can be resumed from, its replay included.
         pub keep_checkpoints: usize [AtLeast(1.0)],
         /// Env faults a run survives: each (an exception in the simulator, or a NaN or
         /// infinity it returned) ends its episode and rebuilds the env; one more stops the run.

@@ -88,8 +88,8 @@ fn readable(dir: &Path) -> Result<()> {
 
 /// The checkpoint to resume from: the newest whose files all read. Each newer one that does
 /// not is set aside as `step_N.unreadable` (never deleted), and said so on stderr (a sweep's
-/// `train.log`). A readable checkpoint whose replay is gone (`has_replay`: pixel runs keep
-/// it beside the latest checkpoint only) cannot be resumed exactly, and is an error.
+/// `train.log`). A readable checkpoint whose replay is gone (`has_replay`: a file of
+/// `checkpoints/replay/` missing) cannot be resumed exactly, and is an error.
 pub fn resumable(run: &Path, has_replay: impl Fn(&Path) -> bool) -> Result<PathBuf> {
     let mut set_aside = Vec::new();
     for dir in list(run)?.into_iter().rev() {
@@ -102,7 +102,7 @@ pub fn resumable(run: &Path, has_replay: impl Fn(&Path) -> bool) -> Result<PathB
             }
             Ok(()) => {
                 return Err(Error::Msg(format!(
-                    "{}: the newest checkpoint that reads, but its replay is gone (a pixel run keeps it beside the latest checkpoint only), so the run cannot go on exactly; the unreadable ones are kept as {}",
+                    "{}: the newest checkpoint that reads, but its replay is gone (a file of checkpoints/replay/ is missing), so the run cannot go on exactly; the unreadable ones are kept as {}",
                     dir.display(),
                     set_aside.join(", ")
                 )));

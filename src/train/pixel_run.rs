@@ -132,6 +132,19 @@ struct PixelState {
     actor_critic_updates: u64,
     non_finite: usize,
     collector: CollectorState,
+    /// The episode files of `checkpoints/replay/` this checkpoint's replay reads; checkpoints
+    /// from before them have none, and their replay in one file beside them.
+    #[serde(default)]
+    replay_files: Option<Vec<u64>>,
+}
+
+/// The episode files that the kept checkpoints of `run` read.
+fn kept_replay_files(run: &std::path::Path) -> Result<std::collections::BTreeSet<u64>> {
+    let mut keep = std::collections::BTreeSet::new();
+    for dir in checkpoint::list(run)? {
+        keep.extend(RunState::<PixelState>::read(&dir)?.mode.replay_files.unwrap_or_default());
+    }
+    Ok(keep)
 }
 
 /// Where a run starts: its replay, collector, schedules, random streams (actions, replay
@@ -174,7 +187,7 @@ impl Start {
         let state = RunState::<PixelState>::read(&dir)?;
         learner.restore_weights(&dir)?;
         learner.restore_training_state(&dir)?;
-        let PixelState { counters, actor_critic_updates, non_finite, collector } = state.mode;
+        let PixelState { counters, actor_critic_updates, non_finite, collector, replay_files } = state.mode;
         if let Some(ac) = learner.ac.as_mut() {
             ac.updates = actor_critic_updates;
         }
@@ -182,11 +195,24 @@ impl Start {
         if let Some(f) = filter {
             f.load(&checkpoint::read(&dir, "filter")?)?;
         }
-        let replay = SequenceReplay::load(
-            &checkpoint::replay_path(&run.path, state.env_steps),
-            &spec.obs_shape,
-            spec.action.dim(),
-        )?;
+        let replay = match replay_files {
+            Some(_) => {
+                let part = checkpoint::read(&dir, "replay_part")?;
+                let replay = SequenceReplay::load_parts(
+                    &checkpoint::replay_dir(&run.path),
+                    &part,
+                    &spec.obs_shape,
+                    spec.action.dim(),
+                )?;
+                SequenceReplay::prune_files(&checkpoint::replay_dir(&run.path), &kept_replay_files(&run.path)?)?;
+                replay
+            }
+            None => SequenceReplay::load(
+                &checkpoint::replay_path(&run.path, state.env_steps),
+                &spec.obs_shape,
+                spec.action.dim(),
+            )?,
+        };
         let collector = Collector::resume(env, seeds.env, collector, &replay, cfg.train.max_env_faults)?;
         let r = &state.rngs;
         let act_noise = r.act_noise.as_ref().ok_or_else(|| {
@@ -273,8 +299,8 @@ impl<'a> PixelRun<'a> {
     }
 
     /// Weights, optimisers, the filter, counters, RNGs and the collector's state in
-    /// `checkpoints/step_<n>/`, and the replay in `checkpoints/replay_<n>.safetensors`
-    /// (only the latest checkpoint keeps one: older ones hold weights for `cip eval`).
+    /// `checkpoints/step_<n>/`, with the replay's part (the episodes held, the open ones);
+    /// the episodes that ended since the last checkpoint go into `checkpoints/replay/`.
     fn checkpoint(&mut self, run: &RunDir) -> Result<()> {
         let started = Instant::now();
         self.write_checkpoint(run)?;
@@ -282,13 +308,15 @@ impl<'a> PixelRun<'a> {
         Ok(())
     }
 
-    fn write_checkpoint(&self, run: &RunDir) -> Result<()> {
+    fn write_checkpoint(&mut self, run: &RunDir) -> Result<()> {
         let step = self.collector.env_steps;
         let mut files = self.learner.files()?;
         if let Some(f) = &self.filter {
             files.push(("filter", f.tensors()));
         }
-        self.replay.save(&checkpoint::replay_path(&run.path, step))?;
+        let part = self.replay.save_parts(&checkpoint::replay_dir(&run.path))?;
+        let replay_files = Some(SequenceReplay::part_files(&part)?.into_iter().collect());
+        files.push(("replay_part", part));
         let state = RunState {
             env_steps: step,
             name: self.cfg.name.clone(),
@@ -305,10 +333,12 @@ impl<'a> PixelRun<'a> {
                 actor_critic_updates: self.learner.ac.as_ref().map_or(0, |ac| ac.updates),
                 non_finite: self.learner.wm.non_finite,
                 collector: self.collector.state(),
+                replay_files,
             },
         }
         .to_json()?;
         checkpoint::save(&run.path, step, &files, &state, self.cfg.train.keep_checkpoints)?;
+        SequenceReplay::prune_files(&checkpoint::replay_dir(&run.path), &kept_replay_files(&run.path)?)?;
         checkpoint::prune_replays(&run.path, step)
     }
 
@@ -503,11 +533,15 @@ impl<'a> PixelRun<'a> {
     }
 }
 
-/// Whether the checkpoint in `dir` of the pixel run at `run` still has its replay (kept
-/// beside the latest checkpoint only).
+/// Whether the checkpoint in `dir` of the pixel run at `run` still has its replay.
 pub fn has_replay(run: &std::path::Path, dir: &std::path::Path) -> bool {
-    let step = checkpoint::read_state(dir).ok().and_then(|s| s["env_steps"].as_u64());
-    step.is_some_and(|step| checkpoint::replay_path(run, step).exists())
+    match RunState::<PixelState>::read(dir) {
+        Ok(RunState { mode: PixelState { replay_files: Some(files), .. }, .. }) => {
+            SequenceReplay::has_files(&checkpoint::replay_dir(run), &files)
+        }
+        Ok(state) => checkpoint::replay_path(run, state.env_steps).exists(),
+        Err(_) => false,
+    }
 }
 
 /// `cip train`: a new run in `run`, or (`resume`) the continuation of the one there.

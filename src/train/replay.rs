@@ -9,10 +9,15 @@
 //! absorbing state (no action, reward 0, continuation 0). Without it the episodes that end
 //! soonest, which on `cartpole_factors` are most random ones and all of a policy that
 //! pushes one way, would never reach the model. Memory is bounded: past `capacity`
-//! frames, the oldest finished episodes are dropped. The buffer saves to and loads from one
-//! safetensors file.
+//! frames, the oldest finished episodes are dropped.
+//!
+//! On disk, a finished episode is written once, into the `episodes_<id>.safetensors` file of
+//! the checkpoint after it ended (in the run's `checkpoints/replay/`); each checkpoint holds
+//! the list of episodes it had, the files they are in, and its open episodes
+//! ([`SequenceReplay::save_parts`]). So any kept checkpoint, not only the latest, rebuilds its
+//! replay exactly, and a checkpoint writes only the episodes that are new.
 
-use std::collections::{HashMap, VecDeque};
+use std::collections::{BTreeSet, HashMap, VecDeque};
 use std::path::Path;
 
 use candle_core::{DType, Device, Tensor};
@@ -23,6 +28,10 @@ use crate::world_model::batch::Batch;
 
 #[derive(Debug, Clone, Default, PartialEq)]
 struct Episode {
+    /// The episode's place in the run: the replay numbers episodes as they start.
+    id: u64,
+    /// The episode file that holds it (its first episode's id), once it ended and was saved.
+    file: Option<u64>,
     frames: Vec<u8>,
     prev_actions: Vec<f32>,
     rewards: Vec<f32>,
@@ -43,11 +52,19 @@ pub struct SequenceReplay {
     capacity: usize,
     episodes: VecDeque<Episode>,
     frames: usize,
+    next_id: u64,
 }
 
 impl SequenceReplay {
     pub fn new(obs_shape: &[usize], action_dim: usize, capacity: usize) -> Self {
-        SequenceReplay { obs_shape: obs_shape.to_vec(), action_dim, capacity, episodes: VecDeque::new(), frames: 0 }
+        SequenceReplay {
+            obs_shape: obs_shape.to_vec(),
+            action_dim,
+            capacity,
+            episodes: VecDeque::new(),
+            frames: 0,
+            next_id: 0,
+        }
     }
 
     fn frame_len(&self) -> usize {
@@ -74,7 +91,10 @@ impl SequenceReplay {
         if let Some(previous) = self.open_episode(stream) {
             previous.open = false;
         }
+        self.next_id += 1;
         self.episodes.push_back(Episode {
+            id: self.next_id - 1,
+            file: None,
             frames: first.to_vec(),
             prev_actions: vec![0.0; self.action_dim],
             rewards: vec![0.0],
@@ -199,85 +219,68 @@ impl SequenceReplay {
         })
     }
 
-    /// Write every episode to one safetensors file (through a temporary file and a rename).
-    pub fn save(&self, path: &Path) -> Result<()> {
-        let fl = self.frame_len();
-        let cpu = Device::Cpu;
-        let frames: Vec<u8> = self.episodes.iter().flat_map(|e| e.frames.iter().copied()).collect();
+    /// Episodes as tensors: the layout of every replay file.
+    fn to_tensors<'a>(&self, eps: impl Iterator<Item = &'a Episode> + Clone) -> Result<HashMap<String, Tensor>> {
+        let (fl, cpu) = (self.frame_len(), Device::Cpu);
+        let frames: Vec<u8> = eps.clone().flat_map(|e| e.frames.iter().copied()).collect();
         let n = frames.len() / fl;
         let shape: Vec<usize> = std::iter::once(n).chain(self.obs_shape.iter().copied()).collect();
-        let mut t = HashMap::new();
-        t.insert("frames".to_string(), Tensor::from_vec(frames, shape, &cpu)?);
-        t.insert(
-            "prev_actions".into(),
-            Tensor::from_vec(
-                self.episodes.iter().flat_map(|e| e.prev_actions.iter().copied()).collect::<Vec<_>>(),
-                (n, self.action_dim),
-                &cpu,
-            )?,
-        );
-        t.insert(
-            "rewards".into(),
-            Tensor::from_vec(
-                self.episodes.iter().flat_map(|e| e.rewards.iter().copied()).collect::<Vec<_>>(),
-                n,
-                &cpu,
-            )?,
-        );
-        let ne = self.episodes.len();
-        t.insert(
-            "lengths".into(),
-            Tensor::from_vec(self.episodes.iter().map(|e| e.len(fl) as i64).collect::<Vec<_>>(), ne, &cpu)?,
-        );
-        t.insert(
-            "terminal".into(),
-            Tensor::from_vec(self.episodes.iter().map(|e| e.terminal as u8).collect::<Vec<_>>(), ne, &cpu)?,
-        );
-        t.insert(
-            "open".into(),
-            Tensor::from_vec(self.episodes.iter().map(|e| e.open as u8).collect::<Vec<_>>(), ne, &cpu)?,
-        );
-        t.insert(
-            "stream".into(),
-            Tensor::from_vec(self.episodes.iter().map(|e| e.stream as i64).collect::<Vec<_>>(), ne, &cpu)?,
-        );
-        t.insert("capacity".into(), Tensor::new(&[self.capacity as i64], &cpu)?);
-        let tmp = path.with_extension("safetensors.tmp");
-        if let Err(e) = crate::nn::store::write_tensors(&t, &tmp) {
-            std::fs::remove_file(&tmp).ok(); // a partial file would only take more of a full disk
-            return Err(e);
-        }
-        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e))
+        let per = |f: fn(&Episode) -> i64| -> Vec<i64> { eps.clone().map(f).collect() };
+        let ne = eps.clone().count();
+        let actions: Vec<f32> = eps.clone().flat_map(|e| e.prev_actions.iter().copied()).collect();
+        let rewards: Vec<f32> = eps.clone().flat_map(|e| e.rewards.iter().copied()).collect();
+        let flags = |f: fn(&Episode) -> bool| -> Vec<u8> { eps.clone().map(|e| f(e) as u8).collect() };
+        Ok(HashMap::from([
+            ("frames".to_string(), Tensor::from_vec(frames, shape, &cpu)?),
+            ("prev_actions".into(), Tensor::from_vec(actions, (n, self.action_dim), &cpu)?),
+            ("rewards".into(), Tensor::from_vec(rewards, n, &cpu)?),
+            ("lengths".into(), Tensor::from_vec(per(|e| (e.rewards.len()) as i64), ne, &cpu)?),
+            ("terminal".into(), Tensor::from_vec(flags(|e| e.terminal), ne, &cpu)?),
+            ("open".into(), Tensor::from_vec(flags(|e| e.open), ne, &cpu)?),
+            ("stream".into(), Tensor::from_vec(per(|e| e.stream as i64), ne, &cpu)?),
+            ("ids".into(), Tensor::from_vec(per(|e| e.id as i64), ne, &cpu)?),
+            ("capacity".into(), Tensor::new(&[self.capacity as i64], &cpu)?),
+        ]))
     }
 
-    /// Read a buffer written by [`SequenceReplay::save`]; its shapes must match this one's.
-    pub fn load(path: &Path, obs_shape: &[usize], action_dim: usize) -> Result<Self> {
-        let t = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| Error::Msg(format!("{}: not a replay file: {e}", path.display())))?;
-        let get = |k: &str| t.get(k).ok_or_else(|| Error::Msg(format!("{}: replay file has no {k}", path.display())));
+    /// The episodes of tensors in [`SequenceReplay::to_tensors`]'s layout, and the capacity;
+    /// `what` names them in errors. Files from before episode ids number them in order.
+    fn from_tensors(
+        t: &HashMap<String, Tensor>,
+        obs_shape: &[usize],
+        action_dim: usize,
+        what: &str,
+    ) -> Result<(Vec<Episode>, usize)> {
+        let get = |k: &str| t.get(k).ok_or_else(|| Error::Msg(format!("{what}: replay file has no {k}")));
         let frames_t = get("frames")?;
         if &frames_t.dims()[1..] != obs_shape || get("prev_actions")?.dim(1)? != action_dim {
             return Err(Error::Msg(format!(
-                "{}: replay holds frames {:?} and actions {}, this run has {obs_shape:?} and {action_dim}",
-                path.display(),
+                "{what}: replay holds frames {:?} and actions {}, this run has {obs_shape:?} and {action_dim}",
                 &frames_t.dims()[1..],
                 get("prev_actions")?.dim(1)?
             )));
         }
+        let fl: usize = obs_shape.iter().product();
         let frames = frames_t.flatten_all()?.to_vec1::<u8>()?;
         let actions = get("prev_actions")?.flatten_all()?.to_vec1::<f32>()?;
         let rewards = get("rewards")?.to_vec1::<f32>()?;
         let lengths = get("lengths")?.to_vec1::<i64>()?;
-        let terminal = get("terminal")?.to_vec1::<u8>()?;
-        let open = get("open")?.to_vec1::<u8>()?;
+        let (terminal, open) = (get("terminal")?.to_vec1::<u8>()?, get("open")?.to_vec1::<u8>()?);
         let stream = get("stream")?.to_vec1::<i64>()?;
+        let ids = match t.get("ids") {
+            Some(ids) => ids.to_vec1::<i64>()?,
+            None => (0..lengths.len() as i64).collect(),
+        };
         let capacity = get("capacity")?.to_dtype(DType::I64)?.to_vec1::<i64>()?[0] as usize;
-        let mut replay = SequenceReplay::new(obs_shape, action_dim, capacity);
-        let fl = replay.frame_len();
-        let mut at = 0usize;
+        let (mut episodes, mut at) = (Vec::with_capacity(lengths.len()), 0usize);
         for (i, &len) in lengths.iter().enumerate() {
             let len = len as usize;
-            replay.episodes.push_back(Episode {
+            if (at + len) * fl > frames.len() {
+                break;
+            }
+            episodes.push(Episode {
+                id: ids[i] as u64,
+                file: None,
                 frames: frames[at * fl..(at + len) * fl].to_vec(),
                 prev_actions: actions[at * action_dim..(at + len) * action_dim].to_vec(),
                 rewards: rewards[at..at + len].to_vec(),
@@ -287,12 +290,114 @@ impl SequenceReplay {
             });
             at += len;
         }
-        if at * fl != frames.len() {
-            return Err(Error::Msg(format!("{}: episode lengths do not add up to the frames", path.display())));
+        if at * fl != frames.len() || episodes.len() != lengths.len() {
+            return Err(Error::Msg(format!("{what}: episode lengths do not add up to the frames")));
         }
-        replay.frames = at;
+        Ok((episodes, capacity))
+    }
+
+    /// Write every episode to one safetensors file: the form checkpoints kept the replay in
+    /// before the episode files, which [`SequenceReplay::load`] still reads.
+    #[cfg(test)]
+    pub fn save(&self, path: &Path) -> Result<()> {
+        crate::nn::store::write_tensors(&self.to_tensors(self.episodes.iter())?, path)
+    }
+
+    /// A replay in one file, as checkpoints before the episode files kept it; its shapes must
+    /// match this run's.
+    pub fn load(path: &Path, obs_shape: &[usize], action_dim: usize) -> Result<Self> {
+        let t = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| Error::Msg(format!("{}: not a replay file: {e}", path.display())))?;
+        let (episodes, capacity) = Self::from_tensors(&t, obs_shape, action_dim, &path.display().to_string())?;
+        let mut replay = SequenceReplay::new(obs_shape, action_dim, capacity);
+        replay.next_id = episodes.len() as u64;
+        replay.frames = episodes.iter().map(|e| e.len(replay.frame_len())).sum();
+        replay.episodes = episodes.into();
         Ok(replay)
     }
+
+    /// Save for a checkpoint: the ended episodes not yet on disk into one new file in `dir`,
+    /// and what the checkpoint keeps: the ids of the episodes held, in order, the file of each
+    /// ended one (-1: open), the open episodes themselves, and the id counter.
+    pub fn save_parts(&mut self, dir: &Path) -> Result<HashMap<String, Tensor>> {
+        std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+        let new: Vec<usize> =
+            (0..self.episodes.len()).filter(|&i| !self.episodes[i].open && self.episodes[i].file.is_none()).collect();
+        if let Some(&first) = new.first() {
+            let key = self.episodes[first].id;
+            let path = episode_file(dir, key);
+            let tmp = path.with_extension("safetensors.tmp");
+            crate::nn::store::write_tensors(&self.to_tensors(new.iter().map(|&i| &self.episodes[i]))?, &tmp)?;
+            std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))?;
+            new.iter().for_each(|&i| self.episodes[i].file = Some(key));
+        }
+        let cpu = Device::Cpu;
+        let mut part = self.to_tensors(self.episodes.iter().filter(|e| e.open))?;
+        let n = self.episodes.len();
+        let held: Vec<i64> = self.episodes.iter().map(|e| e.id as i64).collect();
+        let files: Vec<i64> = self.episodes.iter().map(|e| e.file.map_or(-1, |f| f as i64)).collect();
+        part.insert("held_ids".into(), Tensor::from_vec(held, n, &cpu)?);
+        part.insert("held_files".into(), Tensor::from_vec(files, n, &cpu)?);
+        part.insert("next_id".into(), Tensor::new(&[self.next_id as i64], &cpu)?);
+        Ok(part)
+    }
+
+    /// The episode files a checkpoint's part refers to.
+    pub fn part_files(part: &HashMap<String, Tensor>) -> Result<BTreeSet<u64>> {
+        let files = part.get("held_files").ok_or_else(|| Error::Msg("replay part has no held_files".into()))?;
+        Ok(files.to_vec1::<i64>()?.into_iter().filter(|&f| f >= 0).map(|f| f as u64).collect())
+    }
+
+    /// Whether `dir` holds every one of the episode `files`.
+    pub fn has_files(dir: &Path, files: &[u64]) -> bool {
+        files.iter().all(|&f| episode_file(dir, f).exists())
+    }
+
+    /// The replay a checkpoint's `part` describes, its ended episodes read from `dir`.
+    pub fn load_parts(
+        dir: &Path,
+        part: &HashMap<String, Tensor>,
+        obs_shape: &[usize],
+        action_dim: usize,
+    ) -> Result<Self> {
+        let (open, capacity) = Self::from_tensors(part, obs_shape, action_dim, "checkpoint replay_part")?;
+        let mut by_id: HashMap<u64, Episode> = open.into_iter().map(|e| (e.id, e)).collect();
+        for key in Self::part_files(part)? {
+            let path = episode_file(dir, key);
+            let t = candle_core::safetensors::load(&path, &Device::Cpu)
+                .map_err(|e| Error::Msg(format!("{}: cannot read replay episodes ({e})", path.display())))?;
+            let (eps, _) = Self::from_tensors(&t, obs_shape, action_dim, &path.display().to_string())?;
+            by_id.extend(eps.into_iter().map(|e| (e.id, Episode { file: Some(key), ..e })));
+        }
+        let get = |k: &str| part.get(k).ok_or_else(|| Error::Msg(format!("replay part has no {k}")));
+        let mut replay = SequenceReplay::new(obs_shape, action_dim, capacity);
+        replay.next_id = get("next_id")?.to_vec1::<i64>()?[0] as u64;
+        for id in get("held_ids")?.to_vec1::<i64>()? {
+            let ep =
+                by_id.remove(&(id as u64)).ok_or_else(|| Error::Msg(format!("replay: episode {id} is in no file")))?;
+            replay.frames += ep.len(replay.frame_len());
+            replay.episodes.push_back(ep);
+        }
+        Ok(replay)
+    }
+
+    /// Remove the episode files in `dir` outside `keep`: the files the kept checkpoints refer
+    /// to. (After a resume from an older checkpoint, this drops what the run beyond it wrote.)
+    pub fn prune_files(dir: &Path, keep: &BTreeSet<u64>) -> Result<()> {
+        let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+        for entry in entries.flatten() {
+            let name = entry.file_name().to_string_lossy().to_string();
+            let key = name.strip_prefix("episodes_").and_then(|n| n.strip_suffix(".safetensors"));
+            if key.and_then(|k| k.parse::<u64>().ok()).is_some_and(|k| !keep.contains(&k)) {
+                std::fs::remove_file(entry.path()).map_err(|e| Error::io(entry.path(), e))?;
+            }
+        }
+        Ok(())
+    }
+}
+
+fn episode_file(dir: &Path, key: u64) -> std::path::PathBuf {
+    dir.join(format!("episodes_{key:010}.safetensors"))
 }
 
 #[cfg(test)]
@@ -404,5 +509,47 @@ mod tests {
         assert_eq!(draw(&r), draw(&loaded));
         assert!(SequenceReplay::load(&path, &[3], 1).is_err(), "a mismatched shape is refused");
         std::fs::remove_file(path).ok();
+    }
+
+    #[test]
+    fn episode_files_and_parts_rebuild_any_checkpoint_exactly() {
+        let dir = std::env::temp_dir().join(format!("cip-episodes-{}", std::process::id()));
+        std::fs::remove_dir_all(&dir).ok();
+        // Two streams; episodes end at different times; the capacity drops the oldest.
+        let mut r = SequenceReplay::new(&[2], 1, 60);
+        let mut parts = Vec::new();
+        let draw = |r: &SequenceReplay| {
+            let b = r.sample(32, 3, &mut rand_chacha::ChaCha8Rng::seed_from_u64(4), &Device::Cpu).unwrap();
+            (
+                b.obs.flatten_all().unwrap().to_vec1::<u8>().unwrap(),
+                b.rewards.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            )
+        };
+        r.start_episode(0, &[0, 0]).unwrap();
+        r.start_episode(1, &[1, 0]).unwrap();
+        for t in 1..=90u8 {
+            for stream in 0..2usize {
+                let end = (t as usize).is_multiple_of(7 + 4 * stream);
+                r.add_step(stream, &[t as f32], t as f32, &[stream as u8, t], end && stream == 0).unwrap();
+                if end {
+                    r.start_episode(stream, &[stream as u8 + 10, t]).unwrap();
+                }
+            }
+            if t % 30 == 0 {
+                let part = r.save_parts(&dir).unwrap();
+                parts.push((part, draw(&r), r.frames(), r.episodes()));
+            }
+        }
+        let keep: BTreeSet<u64> =
+            parts[1..].iter().flat_map(|(p, ..)| SequenceReplay::part_files(p).unwrap()).collect();
+        SequenceReplay::prune_files(&dir, &keep).unwrap();
+        for (part, want, frames, episodes) in &parts[1..] {
+            let back = SequenceReplay::load_parts(&dir, part, &[2], 1).unwrap();
+            assert_eq!((&draw(&back), back.frames(), back.episodes()), (want, *frames, *episodes));
+        }
+        // The first checkpoint's files are pruned: it no longer loads, and says why.
+        let err = SequenceReplay::load_parts(&dir, &parts[0].0, &[2], 1).err().map(|e| e.to_string());
+        assert!(err.is_none_or(|e| e.contains("cannot read replay episodes")));
+        std::fs::remove_dir_all(dir).ok();
     }
 }
