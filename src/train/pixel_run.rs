@@ -17,7 +17,7 @@ use crate::config::Config;
 use crate::env::python::PyVecEnv;
 use crate::env::{random_actions, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
-use crate::nn::noise::{Noise, RngState};
+use crate::nn::noise::Noise;
 use crate::nn::store::{restore, weights};
 use crate::train::checkpoint;
 use crate::train::collect::{Collector, CollectorState};
@@ -317,25 +317,20 @@ impl<'a> PixelRun<'a> {
         let part = self.replay.save_parts(&checkpoint::replay_dir(&run.path))?;
         let replay_files = Some(SequenceReplay::part_files(&part)?.into_iter().collect());
         files.push(("replay_part", part));
-        let state = RunState {
-            env_steps: step,
-            name: self.cfg.name.clone(),
-            agent: self.cfg.agent,
-            rngs: Rngs {
-                actions: RngState::of(&self.action_rng),
-                replay: RngState::of(&self.replay_rng),
-                noise: RngState::of(&self.noise.rng),
-                act_noise: Some(RngState::of(&self.act_noise.rng)),
-            },
-            time: self.time.saved(),
-            mode: PixelState {
+        let rngs = Rngs::of(&self.action_rng, &self.replay_rng, &self.noise.rng, Some(&self.act_noise.rng));
+        let state = RunState::of(
+            self.cfg,
+            step,
+            rngs,
+            &self.time,
+            PixelState {
                 counters: self.counters,
                 actor_critic_updates: self.learner.ac.as_ref().map_or(0, |ac| ac.updates),
                 non_finite: self.learner.wm.non_finite,
                 collector: self.collector.state(),
                 replay_files,
             },
-        }
+        )
         .to_json()?;
         checkpoint::save(&run.path, step, &files, &state, self.cfg.train.keep_checkpoints)?;
         SequenceReplay::prune_files(&checkpoint::replay_dir(&run.path), &kept_replay_files(&run.path)?)?;

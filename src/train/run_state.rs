@@ -8,7 +8,9 @@ use std::path::Path;
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
-use crate::config::Agent;
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{Agent, Config};
 use crate::error::{Error, Result};
 use crate::nn::noise::RngState;
 use crate::train::timing::Timings;
@@ -84,7 +86,24 @@ pub struct RunState<M> {
     pub mode: M,
 }
 
+impl Rngs {
+    /// The streams' positions: actions, replay, update noise and (pixel runs) acting noise.
+    pub fn of(actions: &ChaCha8Rng, replay: &ChaCha8Rng, noise: &ChaCha8Rng, act_noise: Option<&ChaCha8Rng>) -> Self {
+        Rngs {
+            actions: RngState::of(actions),
+            replay: RngState::of(replay),
+            noise: RngState::of(noise),
+            act_noise: act_noise.map(RngState::of),
+        }
+    }
+}
+
 impl<M: Serialize + DeserializeOwned> RunState<M> {
+    /// The state of a run of `cfg` at `env_steps`, its time split with this process's folded in.
+    pub fn of(cfg: &Config, env_steps: u64, rngs: Rngs, time: &Timings, mode: M) -> Self {
+        RunState { env_steps, name: cfg.name.clone(), agent: cfg.agent, rngs, time: time.saved(), mode }
+    }
+
     pub fn to_json(&self) -> Result<serde_json::Value> {
         serde_json::to_value(self).map_err(|e| Error::Msg(format!("checkpoint state: {e}")))
     }

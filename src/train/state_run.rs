@@ -23,7 +23,7 @@ use crate::config::{Agent, Config};
 use crate::env::python::PyVecEnv;
 use crate::env::{host_actions, ActionSpace, EnvSpec, VecEnv};
 use crate::error::{Error, Result};
-use crate::nn::noise::{Noise, RngState};
+use crate::nn::noise::Noise;
 use crate::nn::store::restore;
 use crate::train::causal_log::{self, Discovery};
 use crate::train::checkpoint;
@@ -410,18 +410,13 @@ impl<'a> StateRun<'a> {
         files.push(("episodes", episodes));
         let (mark, tail) = self.replay.save_blocks(&checkpoint::replay_dir(&run.path))?;
         files.push(("replay_tail", tail));
-        let state = RunState {
-            env_steps: step,
-            name: self.cfg.name.clone(),
-            agent: self.cfg.agent,
-            rngs: Rngs {
-                actions: RngState::of(&self.action_rng),
-                replay: RngState::of(&self.replay_rng),
-                noise: RngState::of(&self.noise.rng),
-                act_noise: None,
-            },
-            time: self.time.saved(),
-            mode: SacState {
+        let rngs = Rngs::of(&self.action_rng, &self.replay_rng, &self.noise.rng, None);
+        let state = RunState::of(
+            self.cfg,
+            step,
+            rngs,
+            &self.time,
+            SacState {
                 updates: self.sac.updates,
                 due: self.due,
                 causal: self.causal.clone(),
@@ -434,7 +429,7 @@ impl<'a> StateRun<'a> {
                 last_eval: self.last_eval.clone(),
                 replay: Some(mark),
             },
-        };
+        );
         checkpoint::save(&run.path, step, &files, &state.to_json()?, self.cfg.train.keep_checkpoints)?;
         // Blocks that no kept checkpoint needs go, and so do replays in the older one-file form.
         let oldest = checkpoint::list(&run.path)?.first().map(|d| RunState::<SacState>::read(d)).transpose()?;
