@@ -16,7 +16,8 @@ use super::{peer_flags, peer_ms};
 use ifactor_cip::config::Config;
 use ifactor_cip::env::venv;
 use ifactor_cip::error::{Error, Result};
-use ifactor_cip::train::run_dir::{parse_row, RunDir};
+use ifactor_cip::train::row::parse_row;
+use ifactor_cip::train::run_dir::RunDir;
 use ifactor_cip::train::state_run;
 
 pub struct SacLoopBench {

@@ -19,7 +19,8 @@ use serde_json::json;
 use crate::error::{Error, Result};
 use crate::sweep::{Cell, Sweep};
 use crate::train::plots::{self, BandPoint};
-use crate::train::run_dir::{parse_row, run_config};
+use crate::train::row::parse_row;
+use crate::train::run_dir::run_config;
 use stats::Scores;
 
 /// What `cip report` reports.

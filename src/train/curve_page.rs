@@ -5,7 +5,7 @@
 //! that never changes (a fault count that stays 0), says nothing as a curve and is left out.
 
 use crate::train::plots::{BandPoint, CurvePage, Series};
-use crate::train::run_dir::Row;
+use crate::train::row::Row;
 
 /// The headings the small charts stand under, in page order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]

@@ -18,7 +18,7 @@ use crate::error::Result;
 use crate::nn::noise::Noise;
 use crate::train::faults::EnvFaults;
 use crate::train::plots::{self, Labels};
-use crate::train::run_dir::Row;
+use crate::train::row::Row;
 use crate::world_model::model::WorldModel;
 use crate::world_model::rssm::State;
 

@@ -11,6 +11,7 @@ pub mod files;
 pub mod pixel_run;
 pub mod plots;
 pub mod replay;
+pub mod row;
 pub mod run_dir;
 pub mod run_state;
 pub mod seeds;

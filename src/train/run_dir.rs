@@ -1,7 +1,6 @@
 //! The run directory: the resolved config, metrics as JSON lines, CSV and
 //! TensorBoard events, and checkpoints. An existing run is never overwritten without `--force`.
 
-use std::collections::BTreeMap;
 use std::fs::{self, OpenOptions};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -11,15 +10,7 @@ use crate::error::{Error, Result};
 use crate::train::files::write_atomic;
 use crate::train::tensorboard::{EventWriter, Summary};
 
-/// One row of metrics: name to value. A non-finite value is written as JSON's `null`, and
-/// [`parse_row`] reads `null` back as NaN, so that a run which logged one still resumes.
-pub type Row = BTreeMap<String, f64>;
-
-/// A metrics row from its JSON line (`null` as NaN).
-pub fn parse_row(line: &str) -> std::result::Result<Row, serde_json::Error> {
-    let raw: BTreeMap<String, Option<f64>> = serde_json::from_str(line)?;
-    Ok(raw.into_iter().map(|(k, v)| (k, v.unwrap_or(f64::NAN))).collect())
-}
+use crate::train::row::{parse_row, Row};
 
 pub struct RunDir {
     pub path: PathBuf,

@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use serde::{Deserialize, Serialize};
 
-use crate::train::run_dir::Row;
+use crate::train::row::Row;
 
 /// A phase of a run's loop.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
