@@ -1,8 +1,12 @@
 //! `cip report`: its estimators against the rliable package (in the venv), and the report of a
 //! real sweep, checked against the runs' own metrics.
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
+
+use common::TINY_STATE;
 
 use ifactor_cip::env::venv;
 use ifactor_cip::report::stats::{self, Scores};
@@ -106,24 +110,9 @@ fn final_eval(run: &Path) -> f64 {
         .expect("an eval_return")
 }
 
-const TINY: &[&str] = &[
-    "--set",
-    "train.env_steps=600",
-    "--set",
-    "train.prefill=300",
-    "--set",
-    "train.batch=32",
-    "--set",
-    "train.log_every=200",
-    "--set",
-    "train.checkpoint_every=600",
-    "--set",
-    "eval.every=300",
-    "--set",
-    "eval.episodes=1",
-    "--set",
-    "sac.hidden=[32, 32]",
-];
+/// Beside [`common::TINY_STATE`]: the length and schedule of every run here.
+const TINY: &[&str] =
+    &["--set", "train.env_steps=600", "--set", "train.checkpoint_every=600", "--set", "eval.every=300"];
 
 const TASKS: [&str; 2] = ["dmc_state/cartpole_swingup", "dmc_state/reacher_hard"];
 
@@ -136,6 +125,7 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
         .arg(format!("env.task={}", TASKS.join(",")))
         .args(["--seeds", "0-1", "--jobs", "2", "--out"])
         .arg(&out)
+        .args(TINY_STATE)
         .args(TINY)
         .output()
         .unwrap();

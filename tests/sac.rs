@@ -7,7 +7,7 @@
 
 mod common;
 
-use common::{event_files, is_wall_clock, rows};
+use common::{event_files, is_wall_clock, rows, TINY_STATE};
 
 use std::process::Command;
 
@@ -132,10 +132,9 @@ fn a_short_cip_sac_run_on_the_adroit_door_weighs_all_28_actions() {
     let dir = std::env::temp_dir().join(format!("cip-adroit-{}", std::process::id()));
     let out = Command::new(env!("CARGO_BIN_EXE_cip"))
         .args(["train", "--config", "configs/state/cpu.toml", "--logdir", dir.to_str().unwrap(), "--force"])
+        .args(TINY_STATE)
         .args(["--set", "env.task=adroit/door", "--set", "train.env_steps=1200", "--set", "train.prefill=400"])
-        .args(["--set", "train.batch=32", "--set", "train.log_every=200", "--set", "train.checkpoint_every=1200"])
-        .args(["--set", "eval.every=500", "--set", "eval.episodes=1", "--set", "causal.interval=600"])
-        .args(["--set", "sac.hidden=[32, 32]"])
+        .args(["--set", "train.checkpoint_every=1200", "--set", "eval.every=500", "--set", "causal.interval=600"])
         .current_dir(env!("CARGO_MANIFEST_DIR"))
         .output()
         .unwrap();
@@ -223,11 +222,11 @@ fn a_short_cip_sac_run_on_cheetah_writes_its_causal_structure() {
 fn tiny_state_run(dir: &std::path::Path) -> Command {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_cip"));
     cmd.args(["train", "--config", "configs/state/cpu.toml", "--logdir", dir.to_str().unwrap(), "--force"])
+        .args(TINY_STATE)
         .args(["--set", "env.task=dmc_state/cartpole_swingup", "--set", "env.num_envs=2"])
-        .args(["--set", "train.env_steps=2000", "--set", "train.prefill=400", "--set", "train.batch=32"])
-        .args(["--set", "train.log_every=200", "--set", "train.checkpoint_every=1000"])
-        .args(["--set", "eval.every=1000", "--set", "eval.episodes=1", "--set", "causal.interval=600"])
-        .args(["--set", "sac.hidden=[32, 32]", "--set", "sac.auto_alpha=true"])
+        .args(["--set", "train.env_steps=2000", "--set", "train.prefill=400"])
+        .args(["--set", "train.checkpoint_every=1000", "--set", "eval.every=1000"])
+        .args(["--set", "causal.interval=600", "--set", "sac.auto_alpha=true"])
         .current_dir(env!("CARGO_MANIFEST_DIR"));
     cmd
 }

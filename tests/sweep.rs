@@ -6,31 +6,22 @@
 
 mod common;
 
-use common::rows;
+use common::{rows, TINY_STATE};
 
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
 /// A tiny SAC run on cartpole_swingup: two checkpoints in 1200 env steps.
+/// Beside [`common::TINY_STATE`]: the task, length and schedule of every run here.
 const TINY: &[&str] = &[
     "--set",
     "env.task=dmc_state/cartpole_swingup",
     "--set",
     "train.env_steps=1200",
     "--set",
-    "train.prefill=300",
-    "--set",
-    "train.batch=32",
-    "--set",
-    "train.log_every=200",
-    "--set",
     "train.checkpoint_every=600",
     "--set",
     "eval.every=600",
-    "--set",
-    "eval.episodes=1",
-    "--set",
-    "sac.hidden=[32, 32]",
 ];
 
 fn cip() -> Command {
@@ -42,6 +33,7 @@ fn cip() -> Command {
 fn sweep(out: &Path, grid: &str) -> Command {
     let mut cmd = cip();
     cmd.args(["sweep", "--config", "configs/state/cpu.toml", "--grid", grid, "--seeds", "0-1", "--jobs", "2"])
+        .args(TINY_STATE)
         .args(TINY)
         .args(["--out", out.to_str().unwrap()]);
     cmd
@@ -91,6 +83,7 @@ fn a_local_sweep_stops_cleanly_resumes_and_is_idempotent() {
     let alone = base.join("alone");
     let made = cip()
         .args(["train", "--config", "configs/state/cpu.toml", "--set", "agent=sac", "--set", "seed=1"])
+        .args(TINY_STATE)
         .args(TINY)
         .args(["--logdir", alone.to_str().unwrap()])
         .output()

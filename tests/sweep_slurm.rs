@@ -6,31 +6,22 @@
 
 mod common;
 
-use common::rows;
+use common::{rows, TINY_STATE};
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
+/// Beside [`common::TINY_STATE`]: the task, length and schedule of every run here.
 const TINY: &[&str] = &[
     "--set",
     "env.task=dmc_state/cartpole_swingup",
     "--set",
     "train.env_steps=1200",
     "--set",
-    "train.prefill=300",
-    "--set",
-    "train.batch=32",
-    "--set",
-    "train.log_every=200",
-    "--set",
     "train.checkpoint_every=300",
     "--set",
     "eval.every=600",
-    "--set",
-    "eval.episodes=1",
-    "--set",
-    "sac.hidden=[32, 32]",
 ];
 
 /// The test cluster, stopped when dropped.
@@ -78,6 +69,7 @@ fn sweep(cluster: &Cluster, out: &Path, backend: &[&str]) -> Output {
     cluster
         .command(env!("CARGO_BIN_EXE_cip"))
         .args(["sweep", "--config", "configs/state/cpu.toml", "--grid", "agent=sac,cip_sac", "--seeds", "0-1"])
+        .args(TINY_STATE)
         .args(TINY)
         .args(["--out", out.to_str().unwrap()])
         .args(backend)

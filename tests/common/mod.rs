@@ -1,10 +1,27 @@
-//! What the integration tests share: reading a run's metrics without the columns that time
-//! it, and finding its TensorBoard files. Each test crate uses part of it.
+//! What the integration tests share: the tiny state-mode settings, reading a run's metrics
+//! without the columns that time it, and finding its TensorBoard files. Each test crate uses
+//! part of it.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 
 use serde_json::{Map, Value};
+
+/// A state run shrunk to seconds on `configs/state/cpu.toml`: small networks and batches,
+/// 300 random steps, a row every 200 env steps, one evaluation episode. Each test adds its
+/// length and schedule (a later `--set` of the same key wins).
+pub const TINY_STATE: &[&str] = &[
+    "--set",
+    "train.prefill=300",
+    "--set",
+    "train.batch=32",
+    "--set",
+    "train.log_every=200",
+    "--set",
+    "eval.episodes=1",
+    "--set",
+    "sac.hidden=[32, 32]",
+];
 
 /// Columns that time a run rather than compute it, besides the `time_<phase>_s` split.
 pub const WALL_CLOCK: &[&str] = &["wall_s", "updates_per_s", "env_steps_per_s"];
