@@ -6,14 +6,29 @@
 # GPU path compiles though no GPU is here; CIP_SKIP_CUDA_CHECK=1 skips it. For a quick inner
 # loop while editing:
 #   cargo test --release --lib
+#
+# Each step is named and timed, and the times are summed up at the end.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+times=()
+step() {
+  local name=$1 start=$SECONDS
+  shift
+  echo "== $name"
+  "$@"
+  times+=("$(printf '%-34s %5d s' "$name" $((SECONDS - start)))")
+}
+step "setup (apt, venv, release build)" bash scripts/setup.sh
 export PYO3_PYTHON=$PWD/.venv/bin/python
-cargo fmt --check
-cargo clippy --release --all-targets --quiet -- -D warnings
-.venv/bin/ruff check envs_py bench scripts
-.venv/bin/ruff format --check envs_py bench scripts
-.venv/bin/python -m pytest -q envs_py/tests
-cargo test --release
-[ "${CIP_SKIP_CUDA_CHECK:-0}" = 1 ] || bash scripts/setup-cuda.sh --check
+step "rustfmt" cargo fmt --check
+step "clippy -D warnings" cargo clippy --release --all-targets --quiet -- -D warnings
+step "ruff check and format" bash -c '.venv/bin/ruff check envs_py bench scripts && .venv/bin/ruff format --check envs_py bench scripts'
+step "pytest (envs_py)" .venv/bin/python -m pytest -q envs_py/tests
+# The SLURM sweep test starts real slurmctld/slurmd daemons; it runs on its own, timed apart.
+step "cargo test, all but SLURM" cargo test --release -- --skip a_slurm_sweep_requeues
+step "cargo test, SLURM sweep" cargo test --release --test sweep_slurm
+if [ "${CIP_SKIP_CUDA_CHECK:-0}" != 1 ]; then
+  step "CUDA build check (cargo check)" bash scripts/setup-cuda.sh --check
+fi
+echo "== times"
+printf '%s\n' "${times[@]}"
