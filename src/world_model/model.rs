@@ -69,6 +69,52 @@ impl Bound<'_> {
     }
 }
 
+/// The loss's four MI terms (docs/design.md, "IFactor's mutual-information terms"): the
+/// action's information in the controllable blocks (maximised) and in the uncontrollable
+/// ones given s_t-1 (minimised); the reward's in s^r (maximised) and in an, nn given s^r
+/// (minimised).
+fn mi_term_specs<'a>(
+    est: &'a Estimators,
+    (prev_full, sr_t): (&'a Tensor, &'a Tensor),
+    (a_prev, r_t): (&'a Tensor, &'a Tensor),
+    (lambda_a, lambda_r): (f64, f64),
+) -> [MiTerm<'a>; 4] {
+    [
+        MiTerm {
+            name: "mi_action_ctrl",
+            q: est.action_ctrl.as_ref(),
+            blocks: CONTROLLABLE,
+            y: a_prev,
+            bound: Bound::Lower { given: Some(prev_full) },
+            lambda: lambda_a,
+        },
+        MiTerm {
+            name: "mi_action_unctrl",
+            q: est.action_unctrl.as_ref(),
+            blocks: UNCONTROLLABLE,
+            y: a_prev,
+            bound: Bound::Upper { given: prev_full, baseline: est.action_given_state.as_ref() },
+            lambda: lambda_a,
+        },
+        MiTerm {
+            name: "mi_reward_rel",
+            q: est.reward_rel.as_ref(),
+            blocks: REWARD_RELEVANT,
+            y: r_t,
+            bound: Bound::Lower { given: None },
+            lambda: lambda_r,
+        },
+        MiTerm {
+            name: "mi_reward_irr",
+            q: est.reward_irr.as_ref(),
+            blocks: REWARD_IRRELEVANT,
+            y: r_t,
+            bound: Bound::Upper { given: sr_t, baseline: est.reward_given_sr.as_ref() },
+            lambda: lambda_r,
+        },
+    ]
+}
+
 /// One update's losses: what each optimiser steps on, every term by name, and the
 /// posterior rollout (the agent's start states).
 pub struct Losses {
@@ -330,41 +376,7 @@ impl WorldModel {
         let a_prev = Tensor::cat(&seen.actions[1..], 0)?;
         let r_t = rewards.narrow(0, b, (t - 1) * b)?.unsqueeze(1)?;
         let sr_t = sr.narrow(0, b, (t - 1) * b)?.detach();
-        let (lambda_a, lambda_r) = (self.cfg.lambda_a, self.cfg.lambda_r);
-        let specs = [
-            MiTerm {
-                name: "mi_action_ctrl",
-                q: est.action_ctrl.as_ref(),
-                blocks: CONTROLLABLE,
-                y: &a_prev,
-                bound: Bound::Lower { given: Some(&prev_full) },
-                lambda: lambda_a,
-            },
-            MiTerm {
-                name: "mi_action_unctrl",
-                q: est.action_unctrl.as_ref(),
-                blocks: UNCONTROLLABLE,
-                y: &a_prev,
-                bound: Bound::Upper { given: &prev_full, baseline: est.action_given_state.as_ref() },
-                lambda: lambda_a,
-            },
-            MiTerm {
-                name: "mi_reward_rel",
-                q: est.reward_rel.as_ref(),
-                blocks: REWARD_RELEVANT,
-                y: &r_t,
-                bound: Bound::Lower { given: None },
-                lambda: lambda_r,
-            },
-            MiTerm {
-                name: "mi_reward_irr",
-                q: est.reward_irr.as_ref(),
-                blocks: REWARD_IRRELEVANT,
-                y: &r_t,
-                bound: Bound::Upper { given: &sr_t, baseline: est.reward_given_sr.as_ref() },
-                lambda: lambda_r,
-            },
-        ];
+        let specs = mi_term_specs(est, (&prev_full, &sr_t), (&a_prev, &r_t), (self.cfg.lambda_a, self.cfg.lambda_r));
         let mut terms = Vec::new();
         for term in specs {
             let (Some(q), Some(z)) = (term.q, self.stacked(later, term.blocks, true)?) else { continue };
