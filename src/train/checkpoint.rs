@@ -108,10 +108,9 @@ pub fn resumable(run: &Path, has_replay: impl Fn(&Path) -> bool) -> Result<PathB
                 )));
             }
             Err(e) => {
-                let taken = |p: &PathBuf| p.exists();
                 let aside = (0..)
                     .map(|i| dir.with_extension(if i == 0 { "unreadable".into() } else { format!("unreadable.{i}") }))
-                    .find(|p| !taken(p))
+                    .find(|p| !p.exists())
                     .expect("a free name");
                 fs::rename(&dir, &aside).map_err(|err| Error::io(&aside, err))?;
                 eprintln!("warning: {e}; the checkpoint is kept as {} and the one before it is tried", aside.display());
@@ -138,13 +137,14 @@ pub fn replay_path(run: &Path, step: u64) -> PathBuf {
     run.join("checkpoints").join(format!("replay_{step:010}.safetensors"))
 }
 
-/// Where a state run's replay blocks are kept, shared by its checkpoints.
+/// Where a run's replay pieces are kept, shared by its checkpoints: a state run's row blocks,
+/// a pixel run's episode files.
 pub fn replay_dir(run: &Path) -> PathBuf {
     run.join("checkpoints").join("replay")
 }
 
-/// Remove every replay file but the one of the checkpoint at `step`: only the latest
-/// checkpoint is resumed from, and older ones keep weights for `cip eval`.
+/// Remove every replay in the one-file form of older checkpoints but the one of the
+/// checkpoint at `step`: once a run writes its replay in pieces, none is left.
 pub fn prune_replays(run: &Path, step: u64) -> Result<()> {
     let keep = replay_path(run, step);
     let dir = run.join("checkpoints");

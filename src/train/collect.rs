@@ -10,7 +10,7 @@ use serde::{Deserialize, Serialize};
 use crate::env::python::PyVecEnv;
 use crate::env::VecEnv;
 use crate::error::{Error, Result};
-use crate::train::faults::EnvFaults;
+use crate::train::faults::{EnvFaults, When};
 use crate::train::replay::SequenceReplay;
 use crate::train::run_state::Episodes;
 
@@ -105,8 +105,7 @@ impl Collector {
     /// faulted ends its episode there, without the faulted step, and goes on rebuilt.
     pub fn step(&mut self, actions: &Tensor, replay: &mut SequenceReplay) -> Result<()> {
         let out = self.env.step(actions)?;
-        let at = format!("at {} env steps", self.env_steps);
-        self.faults.record(&out, &at, Some(self.max_faults))?;
+        self.faults.record(&out, When::EnvSteps(self.env_steps), Some(self.max_faults))?;
         let next = frames(&out.obs)?;
         for i in 0..next.len() {
             if out.errors[i].is_some() {

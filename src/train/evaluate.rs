@@ -16,7 +16,7 @@ use crate::env::python::PyVecEnv;
 use crate::env::{random_actions, VecEnv};
 use crate::error::Result;
 use crate::nn::noise::Noise;
-use crate::train::faults::EnvFaults;
+use crate::train::faults::{EnvFaults, When};
 use crate::train::plots::{self, Labels};
 use crate::train::row::Row;
 use crate::world_model::model::WorldModel;
@@ -124,7 +124,7 @@ pub fn evaluate(env: &mut PyVecEnv, policy: &Policy, episodes: usize, seed: u64,
         let out = env.step(&actions)?;
         // An episode cut short by a fault (often a policy that drove the simulator to
         // diverge) ends there with the return it had: it is warned about, not replayed.
-        faults.record(&out, "in evaluation", None)?;
+        faults.record(&out, When::Evaluation, None)?;
         for i in 0..n {
             first[i] = out.terminated[i] || out.truncated[i];
             if quota[i] == 0 {

@@ -13,10 +13,26 @@ use crate::error::{Error, Result};
 #[serde(transparent)]
 pub struct EnvFaults(pub u64);
 
+/// When a step was taken, for the fault's message.
+#[derive(Debug, Clone, Copy)]
+pub enum When {
+    EnvSteps(u64),
+    Evaluation,
+}
+
+impl std::fmt::Display for When {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            When::EnvSteps(n) => write!(f, "at {n} env steps"),
+            When::Evaluation => write!(f, "in evaluation"),
+        }
+    }
+}
+
 impl EnvFaults {
-    /// Log and count the faults of `step`, which happened `at` ("at 1200 env steps"); with
-    /// a `max` (`train.max_env_faults`), an error once there are more.
-    pub fn record(&mut self, step: &VecStep, at: &str, max: Option<usize>) -> Result<()> {
+    /// Log and count the faults of `step`, taken `at`; with a `max` (`train.max_env_faults`),
+    /// an error once there are more.
+    pub fn record(&mut self, step: &VecStep, at: When, max: Option<usize>) -> Result<()> {
         for (i, message) in step.errors.iter().enumerate() {
             let Some(message) = message else { continue };
             self.0 += 1;

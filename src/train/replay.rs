@@ -234,7 +234,7 @@ impl SequenceReplay {
             ("frames".to_string(), Tensor::from_vec(frames, shape, &cpu)?),
             ("prev_actions".into(), Tensor::from_vec(actions, (n, self.action_dim), &cpu)?),
             ("rewards".into(), Tensor::from_vec(rewards, n, &cpu)?),
-            ("lengths".into(), Tensor::from_vec(per(|e| (e.rewards.len()) as i64), ne, &cpu)?),
+            ("lengths".into(), Tensor::from_vec(per(|e| e.rewards.len() as i64), ne, &cpu)?),
             ("terminal".into(), Tensor::from_vec(flags(|e| e.terminal), ne, &cpu)?),
             ("open".into(), Tensor::from_vec(flags(|e| e.open), ne, &cpu)?),
             ("stream".into(), Tensor::from_vec(per(|e| e.stream as i64), ne, &cpu)?),

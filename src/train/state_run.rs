@@ -28,7 +28,7 @@ use crate::nn::store::restore;
 use crate::train::causal_log::{self, Discovery};
 use crate::train::checkpoint;
 use crate::train::evaluate::{evaluate, Policy};
-use crate::train::faults::EnvFaults;
+use crate::train::faults::{EnvFaults, When};
 use crate::train::row::Row;
 use crate::train::run_dir::RunDir;
 use crate::train::run_state::{Episodes, Rngs, RunState};
@@ -230,8 +230,7 @@ impl<'a> StateRun<'a> {
         let actions = self.act()?;
         let env_actions = self.spec.action.from_unit(&actions)?;
         let out = self.env.step(&env_actions)?;
-        let at = format!("at {} env steps", self.env_steps);
-        self.faults.record(&out, &at, Some(self.cfg.train.max_env_faults))?;
+        self.faults.record(&out, When::EnvSteps(self.env_steps), Some(self.cfg.train.max_env_faults))?;
         let (s, a, s_next) = (self.obs.to_vec2::<f32>()?, actions.to_vec2::<f32>()?, out.obs.to_vec2::<f32>()?);
         for (open, row) in self.open_actions.iter_mut().zip(env_actions.to_vec2::<f32>()?) {
             open.push(row);
@@ -434,8 +433,8 @@ impl<'a> StateRun<'a> {
         checkpoint::save(&run.path, step, &files, &state.to_json()?, self.cfg.train.keep_checkpoints)?;
         // Blocks that no kept checkpoint needs go, and so do replays in the older one-file form.
         let oldest = checkpoint::list(&run.path)?.first().map(|d| RunState::<SacState>::read(d)).transpose()?;
-        let oldest = oldest.and_then(|s| s.mode.replay).unwrap_or(ReplayMark { written: 0, capacity: 0 });
-        TransitionReplay::prune_blocks(&checkpoint::replay_dir(&run.path), oldest, mark)?;
+        let from = oldest.and_then(|s| s.mode.replay).map_or(0, |m| m.blocks().start);
+        TransitionReplay::prune_blocks(&checkpoint::replay_dir(&run.path), from..mark.blocks().end)?;
         checkpoint::prune_replays(&run.path, step)?;
         self.time.add(Phase::Checkpoint, started);
         Ok(())
@@ -472,7 +471,7 @@ impl<'a> StateRun<'a> {
                     a_dim,
                 )?;
                 // Blocks past this checkpoint were written by a run beyond it that is given up.
-                TransitionReplay::prune_blocks(&blocks, ReplayMark { written: 0, capacity: 0 }, mark)?;
+                TransitionReplay::prune_blocks(&blocks, 0..mark.blocks().end)?;
                 replay
             }
             None => TransitionReplay::load(&checkpoint::replay_path(&run.path, self.env_steps), s_dim, a_dim)?,
@@ -554,12 +553,11 @@ impl<'a> StateRun<'a> {
 
 /// Whether the checkpoint in `dir` of the state run at `run` still has its replay.
 pub fn has_replay(run: &Path, dir: &Path) -> bool {
-    match RunState::<SacState>::read(dir).map(|s| s.mode.replay) {
-        Ok(Some(mark)) => TransitionReplay::has_blocks(&checkpoint::replay_dir(run), mark),
-        Ok(None) => checkpoint::read_state(dir)
-            .ok()
-            .and_then(|s| s["env_steps"].as_u64())
-            .is_some_and(|step| checkpoint::replay_path(run, step).exists()),
+    match RunState::<SacState>::read(dir) {
+        Ok(RunState { mode: SacState { replay: Some(mark), .. }, .. }) => {
+            TransitionReplay::has_blocks(&checkpoint::replay_dir(run), mark)
+        }
+        Ok(state) => checkpoint::replay_path(run, state.env_steps).exists(),
         Err(_) => false,
     }
 }

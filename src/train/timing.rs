@@ -8,7 +8,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::train::row::Row;
 
-/// A phase of a run's loop.
+/// A phase of a run's loop; its index is its place in [`Phase::ALL`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
     /// Stepping the env copies and recording their transitions.
@@ -56,12 +56,8 @@ impl Phase {
 /// Seconds per [`Phase`] and in all, as a checkpoint stores them.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct Timings {
-    env: f64,
-    world_model: f64,
-    actor_critic: f64,
-    causal_discovery: f64,
-    eval: f64,
-    checkpoint: f64,
+    /// Per phase, in the order of [`Phase::ALL`].
+    seconds: [f64; Phase::ALL.len()],
     /// Wall time of the earlier processes; this one's runs from `since`.
     total: f64,
     #[serde(skip, default = "Instant::now")]
@@ -70,54 +66,26 @@ pub struct Timings {
 
 impl Default for Timings {
     fn default() -> Self {
-        let since = Instant::now();
-        Timings {
-            env: 0.0,
-            world_model: 0.0,
-            actor_critic: 0.0,
-            causal_discovery: 0.0,
-            eval: 0.0,
-            checkpoint: 0.0,
-            total: 0.0,
-            since,
-        }
+        Timings { seconds: [0.0; Phase::ALL.len()], total: 0.0, since: Instant::now() }
     }
 }
 
 /// Equal sums; when each process started does not count.
 impl PartialEq for Timings {
     fn eq(&self, other: &Self) -> bool {
-        self.total == other.total && Phase::ALL.into_iter().all(|p| self.get(p) == other.get(p))
+        (self.seconds, self.total) == (other.seconds, other.total)
     }
 }
 
 impl Timings {
-    fn slot(&mut self, phase: Phase) -> &mut f64 {
-        match phase {
-            Phase::Env => &mut self.env,
-            Phase::WorldModel => &mut self.world_model,
-            Phase::ActorCritic => &mut self.actor_critic,
-            Phase::CausalDiscovery => &mut self.causal_discovery,
-            Phase::Eval => &mut self.eval,
-            Phase::Checkpoint => &mut self.checkpoint,
-        }
-    }
-
     /// The seconds spent in `phase` so far.
     pub fn get(&self, phase: Phase) -> f64 {
-        match phase {
-            Phase::Env => self.env,
-            Phase::WorldModel => self.world_model,
-            Phase::ActorCritic => self.actor_critic,
-            Phase::CausalDiscovery => self.causal_discovery,
-            Phase::Eval => self.eval,
-            Phase::Checkpoint => self.checkpoint,
-        }
+        self.seconds[phase as usize]
     }
 
     /// Count the time since `started` to `phase`.
     pub fn add(&mut self, phase: Phase, started: Instant) {
-        *self.slot(phase) += started.elapsed().as_secs_f64();
+        self.seconds[phase as usize] += started.elapsed().as_secs_f64();
     }
 
     /// The run's wall time so far, earlier processes included.
@@ -147,7 +115,7 @@ impl Timings {
             .filter(|&p| self.get(p) > 0.0)
             .map(|p| format!("{} {:.0} s ({:.0}%)", p.label(), self.get(p), share(self.get(p))))
             .collect();
-        let other = (total - Phase::ALL.into_iter().map(|p| self.get(p)).sum::<f64>()).max(0.0);
+        let other = (total - self.seconds.iter().sum::<f64>()).max(0.0);
         parts.push(format!("other {other:.0} s ({:.0}%)", share(other)));
         format!("time: {total:.0} s in all: {}", parts.join(", "))
     }
@@ -159,6 +127,7 @@ mod tests {
 
     #[test]
     fn the_split_sums_phases_and_carries_over_a_resume() {
+        assert!(Phase::ALL.iter().enumerate().all(|(i, &p)| p as usize == i), "a phase indexes its seconds");
         let mut t = Timings::default();
         let started = Instant::now();
         std::thread::sleep(std::time::Duration::from_millis(20));

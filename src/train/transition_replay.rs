@@ -36,7 +36,7 @@ impl ReplayMark {
     }
 
     /// The complete blocks whose rows it holds, some or all.
-    fn blocks(self) -> std::ops::Range<u64> {
+    pub fn blocks(self) -> std::ops::Range<u64> {
         self.first() / BLOCK..self.written / BLOCK
     }
 }
@@ -256,10 +256,9 @@ impl TransitionReplay {
         Ok(n)
     }
 
-    /// Remove the blocks that neither `oldest` (the oldest kept checkpoint's mark) nor any
-    /// later one needs, and those past `upto` (written by a run that went on from a later,
-    /// abandoned checkpoint: they are written again).
-    pub fn prune_blocks(dir: &Path, oldest: ReplayMark, upto: ReplayMark) -> Result<()> {
+    /// Remove every block outside `keep`: those below the oldest kept checkpoint's, and those
+    /// past the current mark (written by a run beyond a checkpoint that was given up).
+    pub fn prune_blocks(dir: &Path, keep: std::ops::Range<u64>) -> Result<()> {
         let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
         for entry in entries.flatten() {
             let name = entry.file_name().to_string_lossy().to_string();
@@ -267,7 +266,7 @@ impl TransitionReplay {
                 .strip_prefix("rows_")
                 .and_then(|n| n.strip_suffix(".safetensors"))
                 .and_then(|n| n.parse::<u64>().ok());
-            if k.is_some_and(|k| k < oldest.blocks().start || k >= upto.blocks().end) {
+            if k.is_some_and(|k| !keep.contains(&k)) {
                 std::fs::remove_file(entry.path()).map_err(|e| Error::io(entry.path(), e))?;
             }
         }
@@ -370,7 +369,7 @@ mod tests {
             marks.push((mark, tail, want.s.to_vec2::<f32>().unwrap(), want.cont.to_vec1::<f32>().unwrap()));
         }
         let (last, oldest) = (marks[2].0, marks[1].0);
-        TransitionReplay::prune_blocks(&dir, oldest, last).unwrap();
+        TransitionReplay::prune_blocks(&dir, oldest.blocks().start..last.blocks().end).unwrap();
         for (mark, tail, s, cont) in &marks[1..] {
             assert!(TransitionReplay::has_blocks(&dir, *mark));
             let back = TransitionReplay::load_blocks(&dir, tail, *mark, 2, 1).unwrap();
@@ -379,7 +378,7 @@ mod tests {
             assert_eq!((back.len(), back.written), ((mark.written as usize).min(capacity), mark.written as usize));
         }
         // Blocks past an earlier mark go: a run resumed from it writes them again.
-        TransitionReplay::prune_blocks(&dir, oldest, oldest).unwrap();
+        TransitionReplay::prune_blocks(&dir, oldest.blocks()).unwrap();
         assert!(!TransitionReplay::has_blocks(&dir, last) && TransitionReplay::has_blocks(&dir, oldest));
         // A missing piece is an error, not a shorter replay.
         let err = TransitionReplay::load_blocks(&dir, &HashMap::new(), last, 2, 1).err().unwrap().to_string();
