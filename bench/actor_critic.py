@@ -11,7 +11,7 @@ it during imagination. Prints one JSON line: ms per update.
 import math
 
 import torch
-from timing import parser, report
+from timing import parser, phase, report
 from torch.nn import functional as F
 
 from world_model import BLOCKS, READS, WorldModel, dist, mlp
@@ -62,25 +62,33 @@ def swap(h, z, n):
     return h, z
 
 
-def imagine(wm, actor, inverse, h, z, action_dim):
-    feats, log_pis, rewards, emps = [feature(h, z)], [], [], []
+def imagine(wm, actor, h, z, action_dim):
+    """The rollout: s_0 .. s_H as (h, z), the actor's features, actions, log pi and rewards."""
+    states, feats, actions, log_pis, rewards = [(h, z)], [feature(h, z)], [], [], []
     for _ in range(HORIZON):
-        mean, std = gaussian(actor(feats[-1]), action_dim, ACTOR_MIN_STD)
-        u = mean + std * torch.randn_like(std)
-        action = torch.tanh(u)
-        log_pi = log_normal(u, mean, std) - log_tanh_jacobian(u)
-        h_next, z_next = prior_step(wm, h, z, action)
-        rewards.append(wm.reward(feature(h_next, z_next, ("ar", "nr"))).squeeze(1))
-        q = gaussian(
-            inverse(torch.cat([feature(h, z, ["ar"]), feature(h_next, z_next, ["ar"])], -1)),
-            action_dim,
-            INVERSE_MIN_STD,
-        )
-        emps.append(log_normal(action, *q) - log_pi)
+        with phase("policy"):
+            mean, std = gaussian(actor(feats[-1]), action_dim, ACTOR_MIN_STD)
+            u = mean + std * torch.randn_like(std)
+            action = torch.tanh(u)
+            log_pi = log_normal(u, mean, std) - log_tanh_jacobian(u)
+        with phase("dynamics"):
+            h, z = prior_step(wm, h, z, action)
+        with phase("heads"):
+            rewards.append(wm.reward(feature(h, z, ("ar", "nr"))).squeeze(1))
+        states.append((h, z))
+        actions.append(action)
         log_pis.append(log_pi)
-        h, z = h_next, z_next
         feats.append(feature(h, z))
-    return feats, log_pis, rewards, emps
+    return states, feats, actions, log_pis, rewards
+
+
+def empowerment(inverse, states, actions, log_pis, action_dim):
+    """E_t = log q(a_t | s_t, s_t+1) - log pi(a_t | s_t) along the rollout."""
+    ar = [feature(h, z, ["ar"]) for h, z in states]
+    return [
+        log_normal(a, *gaussian(inverse(torch.cat([ar[t], ar[t + 1]], -1)), action_dim, INVERSE_MIN_STD)) - log_pi
+        for t, (a, log_pi) in enumerate(zip(actions, log_pis, strict=True))
+    ]
 
 
 def lambda_returns(rewards, values):
@@ -94,30 +102,48 @@ def lambda_returns(rewards, values):
 def clipped_step(opt, loss, params):
     """Gradients for `params` alone (the frozen world model and q get none), clipped, one step."""
     opt.zero_grad(set_to_none=True)
-    loss.backward(inputs=params)
-    torch.nn.utils.clip_grad_norm_(params, 100.0)
-    opt.step()
+    with phase("backward"):
+        loss.backward(inputs=params)
+    with phase("clip"):
+        torch.nn.utils.clip_grad_norm_(params, 100.0)
+    with phase("adam"):
+        opt.step()
 
 
 def update(nets, opts, start, real, action_dim):
     wm, actor, value, target, inverse = nets
-    h, z = swap(*start, start[0]["ar"].shape[0])
-    feats, log_pis, rewards, emps = imagine(wm, actor, inverse, h, z, action_dim)
-    n = feats[0].shape[0]
-    features = torch.cat(feats)
-    slow = target(features).view(HORIZON + 1, n)
-    predicted = value(features[: HORIZON * n].detach()).view(HORIZON, n)
-    ret = lambda_returns([r + ALPHA * e for r, e in zip(rewards, emps, strict=True)], list(slow))
-    entropy = -torch.stack(log_pis)
-    actor_loss = -(ret.mean() + ENTROPY * entropy.mean())
-    value_loss = 0.5 * (predicted - ret.detach()).pow(2).mean()
-    clipped_step(opts[0], actor_loss, list(actor.parameters()))
-    clipped_step(opts[1], value_loss, list(value.parameters()))
-    s, s_next, a = real
-    inverse_loss = -log_normal(a, *gaussian(inverse(torch.cat([s, s_next], -1)), action_dim, INVERSE_MIN_STD)).mean()
-    opts[2].zero_grad(set_to_none=True)
-    inverse_loss.backward()
-    opts[2].step()
+    with phase("swap"):
+        h, z = swap(*start, start[0]["ar"].shape[0])
+    with phase("rollout"):
+        states, feats, actions, log_pis, rewards = imagine(wm, actor, h, z, action_dim)
+    with phase("empowerment"):
+        emps = empowerment(inverse, states, actions, log_pis, action_dim)
+        rewards = [r + ALPHA * e for r, e in zip(rewards, emps, strict=True)]
+    with phase("values and returns"):
+        n = feats[0].shape[0]
+        features = torch.cat(feats)
+        with phase("value forward"):
+            slow = target(features).view(HORIZON + 1, n)
+            predicted = value(features[: HORIZON * n].detach()).view(HORIZON, n)
+        with phase("lambda-returns"):
+            ret = lambda_returns(rewards, list(slow))
+        entropy = -torch.stack(log_pis)
+        actor_loss = -(ret.mean() + ENTROPY * entropy.mean())
+        value_loss = 0.5 * (predicted - ret.detach()).pow(2).mean()
+    with phase("actor step"):
+        clipped_step(opts[0], actor_loss, list(actor.parameters()))
+    with phase("value step"):
+        clipped_step(opts[1], value_loss, list(value.parameters()))
+    with phase("inverse step"):
+        s, s_next, a = real
+        with phase("forward"):
+            dist = gaussian(inverse(torch.cat([s, s_next], -1)), action_dim, INVERSE_MIN_STD)
+            inverse_loss = -log_normal(a, *dist).mean()
+        opts[2].zero_grad(set_to_none=True)
+        with phase("backward"):
+            inverse_loss.backward()
+        with phase("adam"):
+            opts[2].step()
 
 
 def main() -> None:
@@ -148,7 +174,7 @@ def main() -> None:
     def step():
         update((wm, actor, value, target, inverse), opts, start, real, a_dim)
 
-    report(step, args.steps, device)
+    report(step, args.steps, device, args.phases)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 //! Prioritization, on candle.
 //!
 //! The modules form a one-way graph, from the building blocks up (docs/design.md, "Layout"):
-//! `error`, `device`, `linalg`, `nan_json`, `keys` -> `nn` (layers, parameters, Adam, noise,
+//! `error`, `device`, `linalg`, `nan_json`, `keys`, `profile` -> `nn` (layers, parameters, Adam, noise,
 //! distributions) -> `env` (the bridge to Python), `encoder` -> `world_model` -> `cip` ->
 //! `agent` -> `config` -> `train` (run loops, replay, checkpoints, logs) -> `probe` (analysis
 //! of a trained model) and `sweep` (grids of runs, here or on SLURM) -> `report` (a sweep's
@@ -25,6 +25,7 @@ pub mod linalg;
 pub mod nan_json;
 pub mod nn;
 pub mod probe;
+pub mod profile;
 pub mod report;
 pub mod sweep;
 pub mod threads;

@@ -39,6 +39,7 @@ use crate::nn::optim::{clipped_step, Adam, AdamConfig};
 use crate::nn::params::Params;
 use crate::nn::scalars::Scalars;
 use crate::nn::Mlp;
+use crate::profile::timed;
 use crate::world_model::config::{Block, REWARD_RELEVANT};
 use crate::world_model::model::{step_actions, WorldModel};
 use crate::world_model::rssm::{Rollout, Rssm, State};
@@ -195,15 +196,22 @@ impl ActorCritic {
         for _ in 0..horizon {
             let state = out.states.last().expect("start state");
             let feature = self.feature(rssm, state)?;
-            let sample = self.actor.sample(&if through { feature.clone() } else { feature.detach() }, noise)?;
+            let sample = timed("policy", || {
+                self.actor.sample(&if through { feature.clone() } else { feature.detach() }, noise)
+            })?;
             let action = if through { sample.action.clone() } else { sample.action.detach() };
-            let next = step.imagine(state, &action, noise)?;
+            let next = timed("dynamics", || step.imagine(state, &action, noise))?;
             let sr = rssm.feature_sr(&next)?;
-            out.rewards.push(reward.forward(&sr)?.squeeze(1)?);
-            out.cont.push(match &cont {
-                Some(head) => crate::nn::sigmoid(&head.forward(&sr)?.squeeze(1)?)?,
-                None => out.rewards[0].ones_like()?,
-            });
+            let (r, c) = timed("heads", || -> Result<_> {
+                let r = reward.forward(&sr)?.squeeze(1)?;
+                let c = match &cont {
+                    Some(head) => crate::nn::sigmoid(&head.forward(&sr)?.squeeze(1)?)?,
+                    None => r.ones_like()?,
+                };
+                Ok((r, c))
+            })?;
+            out.rewards.push(r);
+            out.cont.push(c);
             out.features.push(feature);
             out.samples.push(sample);
             out.states.push(next);
@@ -279,7 +287,7 @@ impl ActorCritic {
         };
         let (s, s_next, a) = data;
         for step in 0..cip.inverse_updates {
-            let loss = q.loss(s, s_next, a)?;
+            let loss = timed("forward", || q.loss(s, s_next, a))?;
             let l = loss.to_scalar::<f32>()?;
             if step == 0 {
                 m.insert("inverse_loss".into(), l);
@@ -287,7 +295,8 @@ impl ActorCritic {
             if !l.is_finite() {
                 break;
             }
-            opt.step(&loss.backward()?)?;
+            let grads = timed("backward", || loss.backward())?;
+            timed("adam", || opt.step(&grads))?;
         }
         Ok(())
     }
@@ -321,10 +330,13 @@ impl ActorCritic {
         let (h, n) = (traj.samples.len(), traj.states[0].h[0].dim(0)?);
         // The value and its target over every imagined state in one pass each: (H + 1) x N.
         let features = Tensor::cat(&traj.features, 0)?;
-        let slow = self.value.slow(&features)?.reshape((h + 1, n))?;
+        let (slow, predicted) = timed("value forward", || -> Result<_> {
+            let slow = self.value.slow(&features)?.reshape((h + 1, n))?;
+            Ok((slow, self.value.online(&features.narrow(0, 0, h * n)?.detach())?.reshape((h, n))?))
+        })?;
         let targets: Vec<Tensor> = (0..=h).map(|t| slow.get(t)).collect::<candle_core::Result<_>>()?;
-        let predicted = self.value.online(&features.narrow(0, 0, h * n)?.detach())?.reshape((h, n))?;
-        let returns = lambda_returns(rewards, &traj.cont, &targets, self.cfg.gamma, self.cfg.lambda)?;
+        let returns =
+            timed("lambda-returns", || lambda_returns(rewards, &traj.cont, &targets, self.cfg.gamma, self.cfg.lambda))?;
         // w_t = prod_{k < t} c_k: the chance that step t is still inside the episode.
         let mut weights = vec![traj.cont[0].ones_like()?];
         for t in 1..h {
@@ -366,23 +378,26 @@ impl ActorCritic {
         let rssm = &wm.rssm;
         let prev_actions = step_actions(prev_actions)?;
         let mut logged = Scalars::new();
-        let (start, partner) = self.start_states(rssm, posterior, noise)?;
-        let traj = self.imagine(wm, &start, self.cfg.horizon, noise)?;
-        let rewards = self.rewards(rssm, &traj, &mut logged)?;
-        let (actor_loss, value_loss) = self.losses(&traj, &rewards, &mut logged)?;
-        let inverse_data = self.inverse_data(rssm, posterior, &prev_actions, partner.as_deref())?;
+        let (start, partner) = timed("swap", || self.start_states(rssm, posterior, noise))?;
+        let traj = timed("rollout", || self.imagine(wm, &start, self.cfg.horizon, noise))?;
+        let rewards = timed("empowerment", || self.rewards(rssm, &traj, &mut logged))?;
+        let (actor_loss, value_loss) = timed("values and returns", || self.losses(&traj, &rewards, &mut logged))?;
+        let inverse_data =
+            timed("inverse step", || self.inverse_data(rssm, posterior, &prev_actions, partner.as_deref()))?;
         logged.push("actor_loss", &actor_loss);
         logged.push("value_loss", &value_loss);
-        let mut m = logged.read()?;
+        let mut m = timed("metrics", || logged.read())?;
         if !m["actor_loss"].is_finite() || !m["value_loss"].is_finite() {
             m.insert("actor_skipped".into(), 1.0);
             return Ok(m);
         }
         let clip = self.cfg.grad_clip;
-        m.insert("actor_grad_norm".into(), clipped_step(&mut self.actor_opt, &actor_loss, clip)?);
-        m.insert("value_grad_norm".into(), clipped_step(&mut self.value_opt, &value_loss, clip)?);
+        let actor_norm = timed("actor step", || clipped_step(&mut self.actor_opt, &actor_loss, clip))?;
+        m.insert("actor_grad_norm".into(), actor_norm);
+        let value_norm = timed("value step", || clipped_step(&mut self.value_opt, &value_loss, clip))?;
+        m.insert("value_grad_norm".into(), value_norm);
         if let Some(data) = &inverse_data {
-            self.fit_inverse(data, &mut m)?;
+            timed("inverse step", || self.fit_inverse(data, &mut m))?;
         }
         self.updates += 1;
         if self.updates.is_multiple_of(self.cfg.target_every as u64) {

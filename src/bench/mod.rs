@@ -85,7 +85,13 @@ pub enum BenchCommand {
     WorldModel(UpdateArgs),
     /// One CIP actor-critic update (imagination from every posterior state, H = 15; ours,
     /// PyTorch: bench/actor_critic.py).
-    ActorCritic(UpdateArgs),
+    ActorCritic {
+        #[command(flatten)]
+        update: UpdateArgs,
+        /// Also split one round of each by phase, with the GEMM work in each (CPU only).
+        #[arg(long)]
+        phases: bool,
+    },
     /// The world-model loss and every gradient on a device against the CPU (fails beyond 1e-3).
     Parity {
         /// cuda or cuda:N (cpu compares the CPU with itself).
@@ -189,7 +195,7 @@ pub fn run(what: BenchCommand) -> Result<String> {
             encdec::EncDecBench { sizes, steps, rounds, peer, builtin }.run()?.to_string()
         }
         BenchCommand::WorldModel(args) => world_model::run(&args)?.to_string(),
-        BenchCommand::ActorCritic(args) => actor_critic::run(&args)?.to_string(),
+        BenchCommand::ActorCritic { update, phases } => actor_critic::run(&update, phases)?.to_string(),
         BenchCommand::Parity { device, size } => {
             let (b, t) = parse_size("--size", &size)?;
             parity::run(device, b, t)?.to_string()
@@ -309,6 +315,13 @@ pub fn against_peer(
 
 /// Run a PyTorch mirror script and read the `ms_per_step` of its last JSON line.
 pub fn peer_ms(script: &str, args: &[String]) -> Result<f64> {
+    peer_json(script, args)?["ms_per_step"]
+        .as_f64()
+        .ok_or_else(|| Error::Msg(format!("{script} printed no ms_per_step")))
+}
+
+/// Run a PyTorch mirror script and read its last line, a JSON object.
+pub fn peer_json(script: &str, args: &[String]) -> Result<Value> {
     let python = peer_python()?;
     let repo = venv::repo()?;
     let out =
@@ -317,7 +330,6 @@ pub fn peer_ms(script: &str, args: &[String]) -> Result<f64> {
         return Err(Error::Msg(format!("{script} failed: {}", String::from_utf8_lossy(&out.stderr))));
     }
     let text = String::from_utf8_lossy(&out.stdout);
-    let v: Value = serde_json::from_str(text.trim().lines().last().unwrap_or_default())
-        .map_err(|e| Error::Msg(format!("{script} printed {text:?}: {e}")))?;
-    v["ms_per_step"].as_f64().ok_or_else(|| Error::Msg(format!("{script} printed no ms_per_step")))
+    serde_json::from_str(text.trim().lines().last().unwrap_or_default())
+        .map_err(|e| Error::Msg(format!("{script} printed {text:?}: {e}")))
 }

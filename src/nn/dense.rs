@@ -60,15 +60,8 @@ pub fn linear(l: &candle_nn::Linear, x: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// lhs (M, K) . rhs (K, N) by candle's storage product, with a gradient for lhs only.
+/// lhs (M, K) . rhs (K, N) by the same product as candle's matmul, with a gradient for lhs only.
 struct ConstRhs;
-
-impl ConstRhs {
-    fn dims(l1: &Layout, l2: &Layout) -> Result<(usize, usize, usize, usize)> {
-        let ((m, k), n) = (l1.shape().dims2()?, l2.shape().dims2()?.1);
-        Ok((1, m, n, k))
-    }
-}
 
 impl CustomOp2 for ConstRhs {
     fn name(&self) -> &'static str {
@@ -76,8 +69,7 @@ impl CustomOp2 for ConstRhs {
     }
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (b, m, n, k) = Self::dims(l1, l2)?;
-        Ok((s1.matmul(s2, (b, m, n, k), l1, l2)?, Shape::from((m, n))))
+        cpu_product(s1, l1, s2, l2, self.name())
     }
 
     #[cfg(feature = "cuda")]
@@ -88,8 +80,8 @@ impl CustomOp2 for ConstRhs {
         s2: &candle_core::CudaStorage,
         l2: &Layout,
     ) -> Result<(candle_core::CudaStorage, Shape)> {
-        let (b, m, n, k) = Self::dims(l1, l2)?;
-        Ok((s1.matmul(s2, (b, m, n, k), l1, l2)?, Shape::from((m, n))))
+        let ((m, k), n) = (l1.shape().dims2()?, l2.shape().dims2()?.1);
+        Ok((s1.matmul(s2, (1, m, n, k), l1, l2)?, Shape::from((m, n))))
     }
 
     fn bwd(
@@ -100,8 +92,49 @@ impl CustomOp2 for ConstRhs {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         // As candle's matmul backward forms its lhs gradient.
-        Ok((Some(grad.matmul(&rhs.t()?)?), None))
+        Ok((Some(product(grad, &rhs.t()?)?), None))
     }
+}
+
+/// a (M, K) . b (K, N) with no gradient (a backward pass's own products): on the CPU the
+/// same call into `gemm` as candle's matmul, so the same bits, counted by [`crate::profile`].
+fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    match a.device().is_cpu() && a.dtype() == DType::F32 && b.dtype() == DType::F32 {
+        true => a.apply_op2_no_bwd(b, &Product),
+        false => a.matmul(b),
+    }
+}
+
+struct Product;
+
+impl CustomOp2 for Product {
+    fn name(&self) -> &'static str {
+        "fast-dense-product"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        cpu_product(s1, l1, s2, l2, self.name())
+    }
+}
+
+/// The product of two 2-D f32 operands of any strides.
+fn cpu_product(s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout, what: &str) -> Result<(CpuStorage, Shape)> {
+    let ((a, (m, k), sa), (b, (k2, n), sb)) = (strided(s1, l1, what)?, strided(s2, l2, what)?);
+    if k != k2 {
+        candle_core::bail!("{what}: a {m} x {k} matrix times a {k2} x {n} one");
+    }
+    let mut y = vec![0f32; m * n];
+    matmul(&mut y, false, View::strided(a, (m, k), sa), View::strided(b, (k, n), sb), parallelism());
+    Ok((CpuStorage::F32(y), Shape::from((m, n))))
+}
+
+/// A 2-D f32 operand's data from its first element, its shape and its strides.
+type Strided<'a> = (&'a [f32], (usize, usize), (usize, usize));
+
+fn strided<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Strided<'a>> {
+    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {:?}", s.dtype()) };
+    let stride = l.stride();
+    Ok((&data[l.start_offset()..], l.shape().dims2()?, (stride[0], stride[1])))
 }
 
 /// The same layer from candle's ops (and the reference the tests compare with).
@@ -175,10 +208,10 @@ impl CustomOp3 for DenseOp {
             None => dy.clone(),
         };
         let (dw, db) = match w.track_op() {
-            true => (Some(g.t()?.matmul(x)?), Some(g.contiguous()?.apply_op1_no_bwd(&ColumnSums)?)),
+            true => (Some(product(&g.t()?, x)?), Some(g.contiguous()?.apply_op1_no_bwd(&ColumnSums)?)),
             false => (None, None),
         };
-        let dx = if x.track_op() { Some(g.matmul(w)?) } else { None };
+        let dx = if x.track_op() { Some(product(&g, w)?) } else { None };
         Ok((dx, dw, db))
     }
 }

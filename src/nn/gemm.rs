@@ -52,7 +52,7 @@ pub fn matmul(dst: &mut [f32], accumulate: bool, a: View, b: View, par: Parallel
     assert!(a.fits() && b.fits());
     // SAFETY: both views lie inside their slices (asserted above, and by their constructors),
     // dst holds exactly m x n values, and dst, a mutable borrow, aliases neither input.
-    unsafe {
+    crate::profile::gemm(m, n, k, || unsafe {
         gemm::gemm(
             m,
             n,
@@ -74,7 +74,7 @@ pub fn matmul(dst: &mut [f32], accumulate: bool, a: View, b: View, par: Parallel
             false,
             par,
         )
-    }
+    })
 }
 
 #[cfg(test)]

@@ -15,6 +15,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, Tensor, Var};
 
 use crate::error::{Error, Result};
+use crate::profile::timed;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct AdamConfig {
@@ -254,10 +255,10 @@ pub fn clip_grad_norm<'a>(
 /// Backpropagate `loss`, clip the gradient norm of `opt`'s variables at `max_norm` and take
 /// one step. Returns the norm before clipping.
 pub fn clipped_step(opt: &mut Adam, loss: &Tensor, max_norm: f64) -> Result<f32> {
-    let mut grads = loss.backward()?;
+    let mut grads = timed("backward", || loss.backward())?;
     let vars: Vec<Var> = opt.vars().cloned().collect();
-    let norm = clip_grad_norm(&mut grads, &vars, max_norm)?;
-    opt.step(&grads)?;
+    let norm = timed("clip", || clip_grad_norm(&mut grads, &vars, max_norm))?;
+    timed("adam", || opt.step(&grads))?;
     Ok(norm as f32)
 }
 
