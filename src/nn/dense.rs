@@ -19,6 +19,7 @@ use candle_core::{
 use gemm::Parallelism;
 
 use crate::nn::gemm::{matmul, View};
+use crate::nn::pointwise::{expm1_nonpositive, par_apply, par_zip};
 
 use super::Act;
 
@@ -183,10 +184,14 @@ impl CustomOp3 for DenseOp {
         // x (N, I) . W^T (I, O): W^T's rows are W's columns.
         matmul(&mut y, true, View::row_major(x, n, i), View::row_major(w, o, i).t(), parallelism());
         match self.act {
-            Some(Act::Relu) => y.iter_mut().for_each(|v| *v = v.max(0.0)),
-            Some(Act::Elu) => y.iter_mut().for_each(|v| {
+            Some(Act::Relu) => par_apply(&mut y, |v| v.max(0.0)),
+            Some(Act::Elu) => par_apply(&mut y, |v| {
                 let neg = expm1_nonpositive(v.min(0.0));
-                *v = if *v > 0.0 { *v } else { neg };
+                if v > 0.0 {
+                    v
+                } else {
+                    neg
+                }
             }),
             Some(Act::Tanh) => candle_core::bail!("fast-dense: tanh goes through candle's ops"),
             None => {}
@@ -251,45 +256,11 @@ impl CustomOp2 for ActGrad {
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let (dy, y) = (f32_slice(s1, l1, self.name())?, f32_slice(s2, l2, self.name())?);
         let g: Vec<f32> = match self.act {
-            Act::Relu => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { 0.0 }).collect(),
-            Act::Elu => dy.iter().zip(y).map(|(&d, &y)| if y > 0.0 { d } else { d * (y + 1.0) }).collect(),
+            Act::Relu => par_zip(dy, y, |d, y| if y > 0.0 { d } else { 0.0 }),
+            Act::Elu => par_zip(dy, y, |d, y| if y > 0.0 { d } else { d * (y + 1.0) }),
             Act::Tanh => candle_core::bail!("fast-dense: tanh goes through candle's ops"),
         };
         Ok((CpuStorage::F32(g), l1.shape().clone()))
-    }
-}
-
-/// e^x - 1 for x <= 0 in f32, branch-free so that it vectorises: x = k ln 2 + r with
-/// |r| <= ln 2 / 2 (Cody and Waite's two-part ln 2), e^r - 1 by its Taylor polynomial to
-/// r^8, and e^x - 1 = 2^k (e^r - 1) + (2^k - 1), which keeps its precision near 0 too.
-/// Arguments below -87 give e^-87 - 1.
-#[inline(always)]
-fn expm1_nonpositive(x: f32) -> f32 {
-    const LN2_HI: f32 = 0.693_359_4;
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    let x = x.max(-87.0);
-    let k = round_half_away(x * std::f32::consts::LOG2_E);
-    let r = (x - k * LN2_HI) - k * LN2_LO;
-    // (e^r - 1) / r = sum_j r^j / (j + 1)!, j = 0..7.
-    let mut p = 1.0 / 40_320.0;
-    for c in [5_040.0, 720.0, 120.0, 24.0, 6.0, 2.0, 1.0] {
-        p = p * r + 1.0 / c;
-    }
-    let scale = f32::from_bits(((k as i32 + 127) as u32) << 23);
-    scale * (r * p) + (scale - 1.0)
-}
-
-/// `y.round()` for |y| < 2^22 without the libm call that keeps a loop from vectorising:
-/// adding and taking away 1.5 * 2^23 rounds to nearest, ties to even; a tie then goes away
-/// from zero and a zero keeps the sign of y, as `round` has it.
-#[inline(always)]
-fn round_half_away(y: f32) -> f32 {
-    const SHIFT: f32 = 12_582_912.0;
-    let nearest = (y + SHIFT) - SHIFT;
-    if (y - nearest).abs() == 0.5 {
-        y + 0.5f32.copysign(y)
-    } else {
-        nearest.copysign(y)
     }
 }
 
@@ -314,25 +285,6 @@ mod tests {
     use super::*;
     use crate::nn::noise::Noise;
     use candle_core::{Device, Var};
-
-    #[test]
-    fn expm1_matches_libm() {
-        for i in 0..=100_000 {
-            let x = -90.0 * i as f32 / 100_000.0;
-            let (ours, libm) = (expm1_nonpositive(x), x.max(-87.0).exp_m1());
-            assert!((ours - libm).abs() <= 4.0 * f32::EPSILON * libm.abs(), "x = {x}: {ours} vs {libm}");
-        }
-    }
-
-    #[test]
-    fn rounding_matches_round_at_ties_and_between() {
-        for i in -300_000..=300_000 {
-            let y = i as f32 / 2048.0;
-            for y in [y, f32::from_bits(y.to_bits() + 1), f32::from_bits(y.to_bits().saturating_sub(1))] {
-                assert_eq!(round_half_away(y).to_bits(), y.round().to_bits(), "{y}");
-            }
-        }
-    }
 
     #[test]
     fn a_frozen_layer_computes_candles_output_and_input_gradient_bit_for_bit() {

@@ -9,13 +9,14 @@ pub mod gemm;
 pub mod noise;
 pub mod optim;
 pub mod params;
+pub mod pointwise;
 pub mod scalars;
 pub mod store;
 
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
-use dense::linear;
+use dense::dense;
 
 /// Activations between MLP layers.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -41,10 +42,7 @@ pub fn sigmoid(x: &Tensor) -> Result<Tensor> {
     ((x * 0.5)?.tanh()? + 1.0)? * 0.5
 }
 
-/// softplus(x) = max(x, 0) + log(1 + exp(-|x|)): stable for large |x|.
-pub fn softplus(x: &Tensor) -> Result<Tensor> {
-    x.relu()? + (x.abs()?.neg()?.exp()? + 1.0)?.log()?
-}
+pub use pointwise::softplus;
 
 /// log softmax over the last dimension, from primitive ops.
 pub fn log_softmax(x: &Tensor) -> Result<Tensor> {
@@ -136,12 +134,13 @@ impl GruCell {
         GruCell { gates, input_n, hidden_n, hidden: self.hidden }
     }
 
+    /// h' from x and h: the three products, then the gating as one op
+    /// ([`pointwise::gru_gating`]).
     pub fn step(&self, x: &Tensor, h: &Tensor) -> Result<Tensor> {
-        let gates = sigmoid(&linear(&self.gates, &Tensor::cat(&[x, h], D::Minus1)?)?)?;
-        let r = gates.narrow(D::Minus1, 0, self.hidden)?;
-        let u = gates.narrow(D::Minus1, self.hidden, self.hidden)?;
-        let n = (linear(&self.input_n, x)? + (r * linear(&self.hidden_n, h)?)?)?.tanh()?;
-        ((u.ones_like()? - &u)? * n)? + (u * h)?
+        let product = |l: &Linear, x: &Tensor| dense(x, l.weight(), l.bias(), None);
+        let gates = product(&self.gates, &Tensor::cat(&[x, h], D::Minus1)?)?;
+        let pre = Tensor::cat(&[gates, product(&self.input_n, x)?, product(&self.hidden_n, h)?], D::Minus1)?;
+        pointwise::gru_gating(&pre, h)
     }
 }
 

@@ -24,7 +24,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
 use super::config::{Block, WorldModelConfig, REWARD_RELEVANT};
-use crate::nn::dense::{dense, linear};
+use crate::nn::dense::dense;
 use crate::nn::noise::Noise;
 use crate::nn::{frozen_linear, softplus, Act, GruCell};
 
@@ -132,9 +132,10 @@ impl BlockTransition {
         if self.takes_action {
             inputs.push(prev_action);
         }
-        let x = linear(&self.input, &Tensor::cat(&inputs, D::Minus1)?)?.elu(1.0)?;
+        let layer = |l: &Linear, x: &Tensor, act| dense(x, l.weight(), l.bias(), act);
+        let x = layer(&self.input, &Tensor::cat(&inputs, D::Minus1)?, Some(Act::Elu))?;
         let h = self.gru.step(&x, &prev.h[j])?;
-        let raw = linear(&self.prior_out, &linear(&self.prior_hidden, &h)?.elu(1.0)?)?;
+        let raw = layer(&self.prior_out, &layer(&self.prior_hidden, &h, Some(Act::Elu))?, None)?;
         let std = (softplus(&raw.narrow(D::Minus1, stoch, stoch)?)? + min_std)?;
         Ok((h, Dist { mean: raw.narrow(D::Minus1, 0, stoch)?, std }))
     }
