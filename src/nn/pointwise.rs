@@ -14,16 +14,23 @@ use super::dense::f32_slice;
 /// Rows per parallel task: below this much work a second thread costs more than it saves.
 const ROWS_PER_TASK: usize = 64;
 
-/// Values per parallel task of a plain elementwise pass.
-const VALUES_PER_TASK: usize = 1 << 14;
+/// Values per parallel task of a plain elementwise pass. A SAC layer's 256 x 256 values
+/// stay on one thread: state mode runs its twin critics on the two threads already.
+const VALUES_PER_TASK: usize = 1 << 16;
 
-/// `f` applied to every value in place, the slice split among the threads.
+/// `f` applied to every value in place, the slice split among the threads when large.
 pub(crate) fn par_apply(y: &mut [f32], f: impl Fn(f32) -> f32 + Sync) {
-    y.par_chunks_mut(VALUES_PER_TASK).for_each(|c| c.iter_mut().for_each(|v| *v = f(*v)));
+    match y.len() < 2 * VALUES_PER_TASK {
+        true => y.iter_mut().for_each(|v| *v = f(*v)),
+        false => y.par_chunks_mut(VALUES_PER_TASK).for_each(|c| c.iter_mut().for_each(|v| *v = f(*v))),
+    }
 }
 
-/// `f(a_i, b_i)` for every i, the slices split among the threads.
+/// `f(a_i, b_i)` for every i, the slices split among the threads when large.
 pub(crate) fn par_zip(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32 + Sync) -> Vec<f32> {
+    if a.len() < 2 * VALUES_PER_TASK {
+        return a.iter().zip(b).map(|(&a, &b)| f(a, b)).collect();
+    }
     let mut out = vec![0f32; a.len()];
     let tasks =
         out.par_chunks_mut(VALUES_PER_TASK).zip(a.par_chunks(VALUES_PER_TASK)).zip(b.par_chunks(VALUES_PER_TASK));
