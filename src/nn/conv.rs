@@ -29,8 +29,8 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Re
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use crate::nn::dense::f32_slice;
 use crate::nn::gemm::{matmul, View};
+use crate::nn::pointwise::f32_slice;
 use crate::nn::Act;
 
 /// The geometry shared by both ops: see the module docs.

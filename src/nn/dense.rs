@@ -19,7 +19,7 @@ use candle_core::{
 use gemm::Parallelism;
 
 use crate::nn::gemm::{matmul, View};
-use crate::nn::pointwise::{expm1_nonpositive, par_apply, par_zip};
+use crate::nn::pointwise::{expm1_nonpositive, f32_slice, par_apply, par_zip};
 
 use super::Act;
 
@@ -262,22 +262,6 @@ impl CustomOp2 for ActGrad {
         };
         Ok((CpuStorage::F32(g), l1.shape().clone()))
     }
-}
-
-/// The contiguous f32 data of a custom op's operand (the conv ops' and the in-place
-/// optimiser passes' too).
-pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {:?}", s.dtype()) };
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{what}: input must be contiguous") };
-    Ok(&data[start..end])
-}
-
-/// The same, writable, for an in-place op's destination.
-pub(crate) fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut [f32]> {
-    let dtype = s.dtype();
-    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {dtype:?}") };
-    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{what}: input must be contiguous") };
-    Ok(&mut data[start..end])
 }
 
 #[cfg(test)]

@@ -163,7 +163,7 @@ impl Adam {
 mod fused {
     use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Result};
 
-    use crate::nn::dense::{f32_slice as slice, f32_slice_mut as slice_mut};
+    use crate::nn::pointwise::{f32_slice as slice, f32_slice_mut as slice_mut};
 
     /// m <- decay m + rest g (or g^2 with `square`), with rest = 1 - decay rounded from f64
     /// as the tensor ops round it, so that both paths give the same bits.

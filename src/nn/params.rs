@@ -15,7 +15,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use super::dense::{f32_slice as slice, f32_slice_mut as slice_mut};
+use super::pointwise::{f32_slice as slice, f32_slice_mut as slice_mut};
 
 #[derive(Clone)]
 pub struct Params {

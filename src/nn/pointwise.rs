@@ -6,10 +6,9 @@
 //! gradient one more. Other devices and dtypes take the op-by-op reference, which the tests
 //! compare with.
 
+use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor, D};
 use rayon::prelude::*;
-
-use super::dense::f32_slice;
 
 /// Rows per parallel task: below this much work a second thread costs more than it saves.
 const ROWS_PER_TASK: usize = 64;
@@ -251,6 +250,22 @@ impl CustomOp3 for GruGatingGrad {
         });
         Ok((CpuStorage::F32(grad), Shape::from((n, 5 * hidden))))
     }
+}
+
+/// The contiguous f32 data of a custom op's operand (the conv ops' and the in-place
+/// optimiser passes' too).
+pub(crate) fn f32_slice<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {:?}", s.dtype()) };
+    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{what}: input must be contiguous") };
+    Ok(&data[start..end])
+}
+
+/// The same, writable, for an in-place op's destination.
+pub(crate) fn f32_slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, what: &str) -> Result<&'a mut [f32]> {
+    let dtype = s.dtype();
+    let CpuStorage::F32(data) = s else { candle_core::bail!("{what}: only f32 is supported, got {dtype:?}") };
+    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("{what}: input must be contiguous") };
+    Ok(&mut data[start..end])
 }
 
 #[cfg(test)]
