@@ -3,17 +3,17 @@
 //! `causal.interval` steps and the swaps), ours against the CleanRL-style PyTorch loop
 //! `bench/sac_loop.py` on the same task, in one run.
 //!
-//! Ours is `cip train` itself on `configs/state/paper.toml` with a shorter budget and
-//! prefill and no evaluation before the last step; its time per step is the `wall_s` of the
-//! metrics row at the last timed step, which counts from building the envs. Both inverse
-//! models are the maximum-likelihood one, which the PyTorch loop mirrors.
+//! Ours is `cip train` itself on `configs/state/cpu.toml` with a shorter budget and prefill
+//! and no evaluation before the last step; its time per step is the `wall_s` of the metrics
+//! row at the last timed step, which counts from building the envs. The PyTorch loop is given
+//! the preset's batch and hidden width, and mirrors Algorithm 1's phi_c and Eq. 9's target.
 
 use std::path::Path;
 
 use serde_json::{json, Value};
 
 use super::{peer_flags, peer_ms};
-use ifactor_cip::config::Config;
+use ifactor_cip::config::{Agent, Config};
 use ifactor_cip::env::venv;
 use ifactor_cip::error::{Error, Result};
 use ifactor_cip::train::row::parse_row;
@@ -27,9 +27,12 @@ pub struct SacLoopBench {
     pub peer: bool,
 }
 
+/// The preset both loops run at: the CPU one, since the bench times a CPU.
+const PRESET: &str = "configs/state/cpu.toml";
+
 impl SacLoopBench {
-    /// ms per env step of `cip train` for `agent` over `self.steps` env steps.
-    fn ours_ms(&self, agent: &str) -> Result<f64> {
+    /// The preset for `agent`, shortened to `self.steps` env steps with no evaluation before them.
+    fn config(&self, agent: &str) -> Result<Config> {
         let n = self.steps;
         let sets: Vec<String> = [
             format!("agent={agent}"),
@@ -43,44 +46,61 @@ impl SacLoopBench {
             "eval.random_baseline=false".into(),
         ]
         .into();
-        let repo = venv::locate()?.repo;
-        let cfg = Config::load(&repo.join("configs/state/paper.toml"), &sets)?;
+        Config::load(&venv::locate()?.repo.join(PRESET), &sets)
+    }
+
+    /// ms per env step of `cip train` on `cfg` over `self.steps` env steps.
+    fn ours_ms(&self, cfg: &Config) -> Result<f64> {
+        let n = self.steps;
+        let agent = cfg.agent.name();
         let dir = std::env::temp_dir().join(format!("cip-bench-sac-loop-{}-{agent}", std::process::id()));
-        let mut run = RunDir::create(&cfg, Some(&dir), true)?;
-        state_run::train(&cfg, &mut run, false)?;
+        let mut run = RunDir::create(cfg, Some(&dir), true)?;
+        state_run::train(cfg, &mut run, false)?;
         let wall = wall_at(&dir.join("metrics.jsonl"), n as f64);
         std::fs::remove_dir_all(&dir).ok();
         Ok(wall? * 1e3 / n as f64)
     }
 
-    /// bench/sac_loop.py's arguments for `threads` threads.
-    fn peer_args(&self, cip: bool, threads: usize) -> Vec<String> {
+    /// bench/sac_loop.py's arguments for `threads` threads, at `cfg`'s batch and width.
+    fn peer_args(&self, cfg: &Config, threads: usize) -> Result<Vec<String>> {
+        let width = match cfg.sac.hidden.as_slice() {
+            [a, b] if a == b => *a,
+            other => {
+                return Err(Error::config(
+                    "sac.hidden",
+                    format!("bench/sac_loop.py builds two hidden layers of one width, not {other:?}"),
+                ))
+            }
+        };
         let pairs = [
             ("--task", self.task.clone()),
             ("--steps", self.steps.to_string()),
             ("--prefill", self.prefill.to_string()),
             ("--threads", threads.to_string()),
+            ("--hidden", width.to_string()),
+            ("--batch", cfg.train.batch.to_string()),
         ];
-        peer_flags(&pairs, cip)
+        Ok(peer_flags(&pairs, cfg.agent == Agent::CipSac))
     }
 
     pub fn run(&self) -> Result<Value> {
         let cores = ifactor_cip::threads::cores();
         let mut rows = Vec::new();
         let mut table = Vec::new();
-        for (agent, cip) in [("sac", false), ("cip_sac", true)] {
-            let ours = self.ours_ms(agent)?;
+        for agent in ["sac", "cip_sac"] {
+            let cfg = self.config(agent)?;
+            let ours = self.ours_ms(&cfg)?;
             let mut torch = None::<f64>;
             if self.peer {
                 for threads in [1, cores] {
-                    let ms = peer_ms("bench/sac_loop.py", &self.peer_args(cip, threads))?;
+                    let ms = peer_ms("bench/sac_loop.py", &self.peer_args(&cfg, threads)?)?;
                     torch = Some(torch.map_or(ms, |t| t.min(ms)));
                 }
             }
             let ratio = torch.map(|t| ours / t);
             table.push((agent, ours, torch, ratio));
-            rows.push(json!({"agent": agent, "ours_ms_per_step": ours, "torch_ms_per_step": torch, "ratio": ratio,
-                "ours_steps_per_s": 1e3 / ours}));
+            rows.push(json!({"agent": agent, "batch": cfg.train.batch, "hidden": cfg.sac.hidden,
+                "ours_ms_per_step": ours, "torch_ms_per_step": torch, "ratio": ratio, "ours_steps_per_s": 1e3 / ours}));
         }
         println!(
             "{:<8} {:>10} {:>10} {:>8}   (ms per env step over {} env steps of {}, prefill {}; PyTorch's best of 1 and {cores} threads)",

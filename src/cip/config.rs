@@ -23,10 +23,12 @@ documented! {
     #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
     #[serde(deny_unknown_fields, default)]
     pub struct CipConfig {
-        /// Counterfactual augmentation (CIP Sec. 4.1); `false` is the "w/o Aug" ablation. Pixel
-        /// mode swaps the an and nn blocks of imagination start states; state mode adds swapped
-        /// rows to the local causal buffer D_c, from which M^{a->r} is learned again (Algorithm
-        /// 1, Steps 1-2), while SAC's batches stay real (Step 3).
+        /// Counterfactual augmentation (CIP Sec. 4.1): swapped copies join the local causal
+        /// buffer D_c (state mode) or the imagination start states (pixel mode); `false` is the
+        /// "w/o Aug" ablation. Pixel mode swaps the an and nn blocks of start states; state mode
+        /// adds rows whose uncontrollable dimensions each come from another row to D_c, from
+        /// which M^{a->r} is learned again (Algorithm 1, Steps 1-2), while SAC's batches stay
+        /// real (Step 3).
         pub augment: bool [Any],
         /// Fraction of imagination start states (pixel) or of the local causal buffer's rows
         /// (state) that get a counterfactual copy.

@@ -467,6 +467,17 @@ mod tests {
         assert_eq!(sparse.train.batch, 512, "the prefix metaworld covers metaworld_sparse/");
         let cheetah = load("paper.toml", &["env.task=gym/HalfCheetah-v5"]);
         assert_eq!((cheetah.train.batch, cheetah.sac.hidden.clone()), (256, vec![256, 256]));
+        let dmc = load("paper.toml", &[]);
+        assert_eq!(
+            (dmc.env.task.as_str(), dmc.train.batch, dmc.sac.hidden.clone()),
+            ("dmc_state/cheetah_run", 512, vec![1024, 1024])
+        );
+        let dmc_cpu = load("cpu.toml", &[]);
+        assert_eq!(
+            (dmc_cpu.train.batch, dmc_cpu.sac.hidden.clone()),
+            (256, vec![256, 256]),
+            "cpu.toml's by_task wins over its base's"
+        );
         let cpu = load("cpu.toml", &["env.task=metaworld/reach"]);
         assert_eq!((cpu.train.env_steps, cpu.train.batch, cpu.sac.hidden.clone()), (300_000, 256, vec![256, 256]));
         let set = load("cpu.toml", &["env.task=metaworld/reach", "train.batch=64"]);
