@@ -130,6 +130,19 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
         .output()
         .unwrap();
     assert!(made.status.success(), "{}", text(&made));
+    let report = |extra: &[&str]| cip().arg("report").arg(&out).args(["--reps", "2000"]).args(extra).output().unwrap();
+    let poi = normalised_report_scores_each_runs_last_evaluation(&base, &out, &report);
+    raw_report_pools_only_the_probability_of_improvement(&base, &out, poi, &report);
+    partial_runs_and_bad_input_are_named(&base, &out, &report);
+    std::fs::remove_dir_all(base).ok();
+}
+
+/// `cip report` on the sweep `out` with these extra arguments.
+type Report<'a> = dyn Fn(&[&str]) -> Output + 'a;
+
+/// With a normalisation: each run's last `eval_return` per cell, means inside their
+/// intervals, the IQM of the normalised scores across tasks; returns P(cip_sac > sac).
+fn normalised_report_scores_each_runs_last_evaluation(base: &Path, out: &Path, report: &Report) -> f64 {
     let norms = base.join("norms.toml");
     std::fs::write(
         &norms,
@@ -139,8 +152,6 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
         ),
     )
     .unwrap();
-    let report = |extra: &[&str]| cip().arg("report").arg(&out).args(["--reps", "2000"]).args(extra).output().unwrap();
-
     let done = report(&["--baseline", "sac", "--normalise", norms.to_str().unwrap()]);
     assert!(done.status.success(), "{}", text(&done));
     let json: serde_json::Value =
@@ -168,7 +179,12 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
     let poi = json["aggregate"]["cip_sac"]["probability_of_improvement"][0].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&poi) && json["aggregate"]["sac"]["probability_of_improvement"].is_null());
 
-    // Without a normalisation only the probability of improvement is pooled over the tasks.
+    poi
+}
+
+/// Without a normalisation only the probability of improvement is pooled over the tasks,
+/// and a normalisation that misses a task is refused by name.
+fn raw_report_pools_only_the_probability_of_improvement(base: &Path, out: &Path, poi: f64, report: &Report) {
     let raw = report(&["--baseline", "sac"]);
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
@@ -181,7 +197,11 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
     let missing = report(&["--normalise", one_task.to_str().unwrap()]);
     let why = text(&missing);
     assert!(!missing.status.success() && why.contains(TASKS[1]) && why.contains("has no entry in"), "{why}");
+}
 
+/// A run cut short, or one that does not log the metric, leaves the tables and is listed;
+/// a mistyped metric or baseline and a directory that is no sweep are refused by name.
+fn partial_runs_and_bad_input_are_named(base: &Path, out: &Path, report: &Report) {
     // A run whose log stops at 400 env steps, as an interrupted one does, leaves the tables.
     let cut = out.join("sac-dmc_state_reacher_hard-seed1/metrics.jsonl");
     let kept: Vec<String> = std::fs::read_to_string(&cut)
@@ -220,7 +240,6 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
         "{}",
         text(&unknown)
     );
-    let nowhere = cip().args(["report"]).arg(&base).output().unwrap();
+    let nowhere = cip().args(["report"]).arg(base).output().unwrap();
     assert!(!nowhere.status.success() && text(&nowhere).contains("sweep.toml"), "{}", text(&nowhere));
-    std::fs::remove_dir_all(base).ok();
 }

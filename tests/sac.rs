@@ -234,39 +234,52 @@ fn tiny_state_run(dir: &std::path::Path) -> Command {
 #[test]
 fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
     let base = std::env::temp_dir().join(format!("cip-sac-resume-{}", std::process::id()));
-    let (whole, killed) = (base.join("whole"), base.join("killed"));
+    let whole = base.join("whole");
     let out = tiny_state_run(&whole).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let mut child = tiny_state_run(&killed).stdout(std::process::Stdio::null()).spawn().unwrap();
+    let a = rows(&whole);
+    assert!(a.len() >= 10 && a.iter().any(|r| r.contains_key("causal_weight_0") && r.contains_key("alpha")), "{a:?}");
+    killed_mid_run_resumes_to_the_same_run(&whole, &base.join("killed"));
+    a_torn_checkpoint_is_set_aside(&whole, &base.join("torn"));
+    no_checkpoint_yet_starts_over(&whole, &base.join("fresh"));
+    std::fs::remove_dir_all(base).ok();
+}
+
+/// `cip train --resume` on `dir`.
+fn resume(dir: &std::path::Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_cip"))
+        .args(["train", "--resume", "--logdir", dir.to_str().unwrap()])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .unwrap()
+}
+
+/// Killed after its first checkpoint, with a torn metrics row and a torn event (as a kill
+/// in the middle of a write leaves them), the run resumes to the rows, TensorBoard scalars
+/// and causal structures of `whole`, which ran uninterrupted.
+fn killed_mid_run_resumes_to_the_same_run(whole: &std::path::Path, killed: &std::path::Path) {
+    let mut child = tiny_state_run(killed).stdout(std::process::Stdio::null()).spawn().unwrap();
     let start = std::time::Instant::now();
     while !killed.join("checkpoints/step_0000001000").exists() {
         assert!(start.elapsed().as_secs() < 300, "no checkpoint at 1000 env steps");
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    let resume = |dir: &std::path::Path| {
-        Command::new(env!("CARGO_BIN_EXE_cip"))
-            .args(["train", "--resume", "--logdir", dir.to_str().unwrap()])
-            .current_dir(env!("CARGO_MANIFEST_DIR"))
-            .output()
-            .unwrap()
-    };
     // One process per run directory: while the run lives, a second one on its directory is
     // refused, whether it resumes or would clear it, and the refusal names the holder.
     let holder = format!("in use by pid {}", child.id());
-    for second in [resume(&killed), tiny_state_run(&killed).output().unwrap()] {
+    for second in [resume(killed), tiny_state_run(killed).output().unwrap()] {
         let stderr = String::from_utf8_lossy(&second.stderr);
         assert!(second.status.code() == Some(1) && stderr.contains(&holder), "{stderr}");
     }
     child.kill().unwrap();
     child.wait().unwrap();
-    // As a kill in the middle of a write leaves them: a torn metrics row and a torn event.
     let append = |path: std::path::PathBuf, bytes: &[u8]| {
         let mut f = std::fs::OpenOptions::new().append(true).open(path).unwrap();
         std::io::Write::write_all(&mut f, bytes).unwrap();
     };
     append(killed.join("metrics.jsonl"), b"{\"env_steps\": 31");
-    append(event_files(&killed)[0].clone(), &[7, 0, 0]);
-    let out = resume(&killed);
+    append(event_files(killed)[0].clone(), &[7, 0, 0]);
+    let out = resume(killed);
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(
         out.status.success() && stdout.contains("resumed from"),
@@ -282,9 +295,7 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         .filter_map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["time_total_s"].as_f64())
         .collect();
     assert!(total.len() >= 10 && total.windows(2).all(|w| w[1] >= w[0]), "{total:?}");
-    let (a, b) = (rows(&whole), rows(&killed));
-    assert!(a.len() >= 10 && a.iter().any(|r| r.contains_key("causal_weight_0") && r.contains_key("alpha")), "{a:?}");
-    assert_eq!(a, b, "a resumed state run logs what the uninterrupted one did");
+    assert_eq!(rows(whole), rows(killed), "a resumed state run logs what the uninterrupted one did");
     // TensorBoard holds each step once, as the uninterrupted run's events do.
     let scalars = |dir: &std::path::Path| {
         let mut all: Vec<(i64, String)> = event_files(dir)
@@ -296,14 +307,15 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         all.sort();
         all
     };
-    assert_eq!(scalars(&whole), scalars(&killed));
+    assert_eq!(scalars(whole), scalars(killed));
     let discoveries = |dir: &std::path::Path| std::fs::read_to_string(dir.join("causal.jsonl")).unwrap();
-    assert_eq!(discoveries(&whole), discoveries(&killed), "and finds the same causal structures");
+    assert_eq!(discoveries(whole), discoveries(killed), "and finds the same causal structures");
+}
 
-    // A finished run whose last checkpoint was torn (a disk that filled, a node that died
-    // mid-write) goes on from the newest one that reads, sets the torn one aside, and
-    // writes the same run again from there.
-    let torn = base.join("torn");
+/// A finished run whose last checkpoint was torn (a disk that filled, a node that died
+/// mid-write) goes on from the newest one that reads, sets the torn one aside, and writes
+/// the same run again from there.
+fn a_torn_checkpoint_is_set_aside(whole: &std::path::Path, torn: &std::path::Path) {
     assert!(Command::new("cp")
         .args(["-r", whole.to_str().unwrap(), torn.to_str().unwrap()])
         .status()
@@ -312,7 +324,7 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
     let actor = torn.join("checkpoints/step_0000002000/actor.safetensors");
     let bytes = std::fs::read(&actor).unwrap();
     std::fs::write(&actor, &bytes[..bytes.len() / 2]).unwrap();
-    let out = resume(&torn);
+    let out = resume(torn);
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{stderr}");
     assert!(
@@ -323,12 +335,13 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         String::from_utf8_lossy(&out.stdout).contains("resumed from")
             && torn.join("checkpoints/step_0000002000.unreadable/actor.safetensors").exists()
     );
-    assert_eq!(rows(&torn), a, "resumed from the checkpoint before, it is the same run");
+    assert_eq!(rows(torn), rows(whole), "resumed from the checkpoint before, it is the same run");
+}
 
-    // A run directory whose run died before its first checkpoint starts from the beginning;
-    // here on one thread, where the runs above had the second core's fork (on two cores).
-    let fresh = base.join("fresh");
-    std::fs::create_dir_all(&fresh).unwrap();
+/// A run directory whose run died before its first checkpoint starts from the beginning;
+/// here on one thread, where `whole` had the second core's fork (on two cores).
+fn no_checkpoint_yet_starts_over(whole: &std::path::Path, fresh: &std::path::Path) {
+    std::fs::create_dir_all(fresh).unwrap();
     std::fs::copy(whole.join("config.toml"), fresh.join("config.toml")).unwrap();
     std::fs::write(fresh.join("metrics.jsonl"), "{\"env_steps\":0.0,\"random_return\":null}\n").unwrap();
     let out = Command::new(env!("CARGO_BIN_EXE_cip"))
@@ -339,8 +352,7 @@ fn a_state_run_killed_with_sigkill_resumes_to_the_same_metrics() {
         .unwrap();
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success() && stdout.contains("no checkpoint yet"), "{stdout}");
-    assert_eq!(rows(&fresh), a, "started afresh on one thread, it is the same run");
-    std::fs::remove_dir_all(base).ok();
+    assert_eq!(rows(fresh), rows(whole), "started afresh on one thread, it is the same run");
 }
 
 #[test]
