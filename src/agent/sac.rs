@@ -212,11 +212,10 @@ impl Sac {
         Ok(self.log_alpha.as_tensor().exp()?.to_vec1::<f32>()?[0] as f64)
     }
 
-    /// The weights (A,) the entropy and empowerment use: causal ones, or all 1.
-    fn weights(&self, causal: &CausalStructure, device: &Device) -> Result<Tensor> {
-        let on = self.cip.as_ref().is_some_and(|c| c.causal_weights);
-        let w: Vec<f32> = if on { causal.weights.clone() } else { vec![1.0; causal.weights.len()] };
-        Ok(Tensor::from_vec(w, causal.weights.len(), device)?)
+    /// The weights (A,) the entropy and empowerment use: the causal ones (all 1 for SAC, and
+    /// for `cip_sac` until its first discovery).
+    fn action_weights(causal: &CausalStructure, device: &Device) -> Result<Tensor> {
+        Ok(Tensor::from_vec(causal.weights.clone(), causal.weights.len(), device)?)
     }
 
     /// The critics' step toward [`soft_target`] (Eq. 9). Returns the loss and Q1(s, a).
@@ -298,7 +297,7 @@ impl Sac {
     /// until then `cip_sac` is SAC.
     pub fn update(&mut self, batch: &Transitions, causal: &CausalStructure, noise: &mut Noise) -> Result<Metrics> {
         let mut m = Metrics::new();
-        let w = self.weights(causal, batch.s.device())?;
+        let w = Self::action_weights(causal, batch.s.device())?;
         let alpha = self.alpha()?;
         // phi_c is lent to the critic's and the actor's steps, which borrow self mutably for
         // their optimisers, and put back before its own step.

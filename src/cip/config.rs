@@ -41,9 +41,6 @@ documented! {
         pub empowerment_estimate: EmpowermentEstimate [Any],
         /// The actor and value read s^r only ("w/i Cs" in the CIP appendix).
         pub mask_instead: bool [Any],
-        /// State mode: weigh entropy and empowerment by the causal action weights (Eq. 6-8);
-        /// `false` sets every weight to 1.
-        pub causal_weights: bool [Any],
         /// Pixel mode: hidden layers of the inverse dynamics model q(a | s, s').
         pub inverse_hidden: Vec<usize> [Widths],
         /// Pixel mode: Adam learning rate of q.
@@ -67,7 +64,6 @@ impl Default for CipConfig {
             alpha: 0.2,
             empowerment_estimate: EmpowermentEstimate::Sampled,
             mask_instead: false,
-            causal_weights: true,
             inverse_hidden: vec![256, 256],
             inverse_lr: 3e-4,
             inverse_updates: 1,

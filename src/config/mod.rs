@@ -405,6 +405,8 @@ mod tests {
         // Options that were tried and dropped are gone (docs/design.md, "What was tried").
         let e = key_of(load("", &["world_model.lambda_nn_sr=1"]));
         assert!(e.starts_with("world_model.lambda_nn_sr: unknown key"), "{e}");
+        let e = key_of(load("agent = \"cip_sac\"", &["cip.causal_weights=false"]));
+        assert!(e.starts_with("cip.causal_weights: unknown key"), "{e}");
         let e = key_of(load("sed = 3", &[]));
         assert!(e.contains("did you mean `seed`"), "{e}");
     }
