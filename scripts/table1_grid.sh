@@ -4,6 +4,7 @@
 #   1. sac on dmc_state/cartpole_swingup to 100k env steps, seeds 0-2;
 #   2. sac and cip_sac on dmc_state/cheetah_run and gym/HalfCheetah-v5 to 300k, seeds 0-2;
 #   3. the "w/o Aug" and "w/o Emp" rows of CIP's Table 1 on dmc_state/cheetah_run, seeds 0-2.
+# Table 1 with its ablation rows: `cip report sweeps/main sweeps/no_aug sweeps/no_emp --baseline sac`.
 # Ctrl-C checkpoints every run; launching the script again continues where it stopped
 # (`--fresh-binary` first replaces the grid's copy with this checkout's build).
 set -euo pipefail

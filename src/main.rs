@@ -82,10 +82,12 @@ enum Command {
     /// A sweep's results: per task the mean, median and interquartile mean over seeds with
     /// 95% stratified bootstrap intervals, the IQM across tasks and the probability of
     /// improvement over a baseline (rliable's estimators), and curves with 95% bands; writes
-    /// report.md, report.json and plots/report_<task>.png in the sweep directory.
+    /// report.md, report.json and plots/report_<task>.png in the (first) sweep directory.
     Report {
-        /// The sweep directory (--out of `cip sweep`).
-        dir: PathBuf,
+        /// The sweep directory (--out of `cip sweep`). Several report as one, in the first:
+        /// each variant then also names the `--set`s that tell its sweep from the others.
+        #[arg(required = true)]
+        dirs: Vec<PathBuf>,
         #[command(flatten)]
         options: ifactor_cip::report::Options,
     },
@@ -254,7 +256,7 @@ fn run(cli: Cli) -> Result<()> {
             println!("{}", ifactor_cip::sweep::status::status(&dir)?)
         }
         Command::Sweep { action: None, launch } => ifactor_cip::sweep::launch(&launch)?,
-        Command::Report { dir, options } => print!("{}", ifactor_cip::report::report(&dir, &options)?),
+        Command::Report { dirs, options } => print!("{}", ifactor_cip::report::report(&dirs, &options)?),
         Command::Config { config, set } => print!("{}", Config::load(&config, &set)?.describe()?),
         Command::Eval { run, episodes, video, seed } => {
             ifactor_cip::train::eval_run::eval_run(&run, episodes, video.as_deref(), seed)?;

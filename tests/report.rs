@@ -133,6 +133,7 @@ fn a_sweeps_report_holds_its_runs_scores_and_lists_the_unfinished() {
     let report = |extra: &[&str]| cip().arg("report").arg(&out).args(["--reps", "2000"]).args(extra).output().unwrap();
     let poi = normalised_report_scores_each_runs_last_evaluation(&base, &out, &report);
     raw_report_pools_only_the_probability_of_improvement(&base, &out, poi, &report);
+    an_ablation_sweep_reports_beside_the_main_one(&base, &out);
     partial_runs_and_bad_input_are_named(&base, &out, &report);
     std::fs::remove_dir_all(base).ok();
 }
@@ -197,6 +198,35 @@ fn raw_report_pools_only_the_probability_of_improvement(base: &Path, out: &Path,
     let missing = report(&["--normalise", one_task.to_str().unwrap()]);
     let why = text(&missing);
     assert!(!missing.status.success() && why.contains(TASKS[1]) && why.contains("has no entry in"), "{why}");
+}
+
+/// An ablation's own sweep (`--set cip.augment=false`) reported with the main one: its runs
+/// form a variant named by that set, written into the first sweep's report.
+fn an_ablation_sweep_reports_beside_the_main_one(base: &Path, out: &Path) {
+    let ablation = base.join("no_aug");
+    let made = cip()
+        .args(["sweep", "--config", "configs/state/cpu.toml", "--set", "agent=cip_sac", "--set"])
+        .arg(format!("env.task={}", TASKS[0]))
+        .args(["--set", "cip.augment=false", "--seeds", "0-1", "--jobs", "2", "--out"])
+        .arg(&ablation)
+        .args(TINY_STATE)
+        .args(TINY)
+        .output()
+        .unwrap();
+    assert!(made.status.success(), "{}", text(&made));
+    let both =
+        cip().arg("report").args([out, &ablation]).args(["--reps", "2000", "--baseline", "sac"]).output().unwrap();
+    assert!(both.status.success(), "{}", text(&both));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    let cells = json["tasks"][TASKS[0]].as_object().unwrap();
+    let names: Vec<&str> = cells.keys().map(String::as_str).collect();
+    assert_eq!(names, ["cip_sac", "cip_sac, cip.augment=false", "sac"], "{}", text(&both));
+    let want: Vec<f64> = (0..2).map(|s| final_eval(&ablation.join(format!("seed{s}")))).collect();
+    let got: Vec<f64> =
+        cells["cip_sac, cip.augment=false"]["scores"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(got, want, "the ablation's scores are its runs' last eval_return");
+    assert!(!ablation.join("report.json").exists(), "the report goes into the first sweep only");
 }
 
 /// A run cut short, or one that does not log the metric, leaves the tables and is listed;

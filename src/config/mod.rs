@@ -218,6 +218,10 @@ impl Agent {
     }
 }
 
+/// Keys removed from the config, as (table, key, the value the code still follows): a run
+/// directory that holds one with that value resumes ([`Config::from_saved_run`]).
+const RETIRED: &[(&str, &str, Value)] = &[("cip", "causal_weights", Value::Boolean(true))];
+
 const TASK_FAMILIES: &[&str] = &["dmc/", "dmc_state/", "gym/", "metaworld/", "metaworld_sparse/", "adroit/"];
 
 impl Config {
@@ -243,6 +247,23 @@ impl Config {
 
     pub fn from_table(table: Table) -> Result<Config> {
         Self::checked(table).map_err(docs::with_key_doc)
+    }
+
+    /// The config a run directory saved (its config.toml, every key written out). A key
+    /// removed since then is dropped where it holds the one value the code still follows,
+    /// so that the run resumes as it was; any other value of it is an error naming the key.
+    pub fn from_saved_run(mut table: Table) -> Result<Config> {
+        for (section, key, kept) in RETIRED {
+            let Some(Value::Table(t)) = table.get_mut(*section) else { continue };
+            match t.remove(*key) {
+                Some(v) if v != *kept => {
+                    let why = format!("was removed; this run holds {v}, and cip now always runs with {kept}");
+                    return Err(Error::config(format!("{section}.{key}"), why));
+                }
+                _ => {}
+            }
+        }
+        Self::from_table(table)
     }
 
     /// `cfg` as a TOML preset with every key's doc and default as comments (`cip config`).
@@ -407,6 +428,14 @@ mod tests {
         assert!(e.starts_with("world_model.lambda_nn_sr: unknown key"), "{e}");
         let e = key_of(load("agent = \"cip_sac\"", &["cip.causal_weights=false"]));
         assert!(e.starts_with("cip.causal_weights: unknown key"), "{e}");
+        let saved = |v: bool| {
+            let mut table = Table::try_from(Config::default()).unwrap();
+            table["cip"].as_table_mut().unwrap().insert("causal_weights".into(), Value::Boolean(v));
+            Config::from_saved_run(table)
+        };
+        saved(true).expect("a run saved with the retired key at its kept value resumes");
+        let e = key_of(saved(false));
+        assert!(e.starts_with("cip.causal_weights: was removed; this run holds false"), "{e}");
         let e = key_of(load("sed = 3", &[]));
         assert!(e.contains("did you mean `seed`"), "{e}");
     }

@@ -1,10 +1,12 @@
-//! `cip report DIR`: a sweep's results with honest uncertainty. Per task and agent over
+//! `cip report DIR...`: a sweep's results with honest uncertainty. Per task and agent over
 //! seeds, the mean, median and interquartile mean with 95% stratified bootstrap confidence
 //! intervals (rliable's definitions, [`stats`]); across tasks, the IQM of normalised scores
 //! where a normalisation is given; the probability of improvement of each agent over a
 //! baseline; and curves per task with 95% bands. It reads only what the runs wrote
 //! (metrics.jsonl, config.toml), and lists unfinished runs with the step they reached and
-//! finished runs that do not log the metric.
+//! finished runs that do not log the metric. Several sweeps report as one (an ablation sweep
+//! beside the main one): each run's variant then also names the sweep-wide `--set`s that
+//! tell its sweep from the others.
 
 pub mod stats;
 
@@ -79,6 +81,37 @@ fn variant(sweep: &Sweep, cell: &Cell, agent: &str) -> String {
     } else {
         parts.join(", ")
     }
+}
+
+/// The sweep-wide `--set`s of `sweep` that not every one of `all` shares, as a label suffix
+/// (`, cip.augment=false`); agent and task are named by the variant and the table already.
+fn distinguishing_sets(sweep: &Sweep, all: &[Sweep]) -> String {
+    let named = |s: &&String| !s.starts_with("agent=") && !s.starts_with("env.task=");
+    let distinct = |s: &&String| !all.iter().all(|other| other.sets.contains(s));
+    sweep.sets.iter().filter(named).filter(distinct).map(|s| format!(", {s}")).collect()
+}
+
+/// Every run of the sweeps in `dirs`, read back; with several sweeps a run's name leads with
+/// its sweep's directory name and its variant ends with [`distinguishing_sets`].
+fn read_runs(dirs: &[PathBuf], opts: &Options) -> Result<Vec<Run>> {
+    let sweeps: Vec<Sweep> = dirs.iter().map(|d| Sweep::read(d)).collect::<Result<_>>()?;
+    let mut runs = Vec::new();
+    for (dir, sweep) in dirs.iter().zip(&sweeps) {
+        let (prefix, suffix) = match sweeps.len() {
+            1 => (String::new(), String::new()),
+            _ => {
+                let name = dir.file_name().map_or_else(|| dir.display().to_string(), |n| n.to_string_lossy().into());
+                (format!("{name}/"), distinguishing_sets(sweep, &sweeps))
+            }
+        };
+        for cell in &sweep.runs {
+            let mut run = read_run(dir, sweep, cell, opts)?;
+            run.name.insert_str(0, &prefix);
+            run.variant.push_str(&suffix);
+            runs.push(run);
+        }
+    }
+    Ok(runs)
 }
 
 fn read_run(dir: &Path, sweep: &Sweep, cell: &Cell, opts: &Options) -> Result<Run> {
@@ -158,12 +191,13 @@ impl Norms {
 
 /// `cip report`: write report.md, report.json and plots/report_<task>.png in `dir`, and
 /// return report.md's text.
-pub fn report(dir: &Path, opts: &Options) -> Result<String> {
+/// The report of the sweeps in `dirs` (at least one), written into the first.
+pub fn report(dirs: &[PathBuf], opts: &Options) -> Result<String> {
     if opts.reps < 100 {
         return Err(Error::config("--reps", format!("is {}; intervals need at least 100 resamples", opts.reps)));
     }
-    let sweep = Sweep::read(dir)?;
-    let runs: Vec<Run> = sweep.runs.iter().map(|c| read_run(dir, &sweep, c, opts)).collect::<Result<_>>()?;
+    let Some(dir) = dirs.first() else { return Err(Error::Msg("cip report needs a sweep directory".into())) };
+    let runs = read_runs(dirs, opts)?;
     let logged: BTreeSet<&String> = runs.iter().flat_map(|r| &r.logged).collect();
     if !logged.is_empty() && !logged.contains(&opts.metric) {
         let names: Vec<&str> = logged.iter().map(|k| k.as_str()).collect();
@@ -184,14 +218,14 @@ pub fn report(dir: &Path, opts: &Options) -> Result<String> {
     if let Some(b) = opts.baseline.as_deref().filter(|b| !variants.contains(b)) {
         return Err(Error::config(
             "--baseline",
-            format!("{b:?} is not a variant of this sweep (they are {variants:?})"),
+            format!("{b:?} is not a variant of the sweeps (they are {variants:?})"),
         ));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     let at = opts.at.map_or(" at each run's end".into(), |a| format!(" at {a} env steps"));
     let mut md = format!(
         "# Report: {}\n\nMetric `{}`{at}; 95% stratified bootstrap intervals, {} resamples.\n\n",
-        dir.display(),
+        dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", "),
         opts.metric,
         opts.reps
     );

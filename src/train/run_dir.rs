@@ -258,7 +258,7 @@ pub fn run_config(run: &Path) -> Result<Config> {
     let text = std::fs::read_to_string(&path).map_err(|e| Error::io(&path, e))?;
     let table =
         toml::from_str(&text).map_err(|e| Error::Config { key: path.display().to_string(), message: e.to_string() })?;
-    Config::from_table(table)
+    Config::from_saved_run(table)
 }
 
 #[cfg(test)]
