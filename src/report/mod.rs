@@ -189,9 +189,8 @@ impl Norms {
     }
 }
 
-/// `cip report`: write report.md, report.json and plots/report_<task>.png in `dir`, and
-/// return report.md's text.
-/// The report of the sweeps in `dirs` (at least one), written into the first.
+/// `cip report`: the report of the sweeps in `dirs` (at least one); write report.md,
+/// report.json and plots/report_<task>.png in the first, and return report.md's text.
 pub fn report(dirs: &[PathBuf], opts: &Options) -> Result<String> {
     if opts.reps < 100 {
         return Err(Error::config("--reps", format!("is {}; intervals need at least 100 resamples", opts.reps)));
